@@ -85,3 +85,32 @@ def plot_evaluation(result: EvaluationResult, flow, config, title: str | None = 
     title = title or f"success {rate:.1%} over {result.episodes} episodes ({k} shown)"
     return plot_trajectories(flow, result.trajectories[:, :k].numpy(), result.success[:k].numpy(),
                              result.target[:k].numpy(), 0.0, config, title=title, max_paths=k)
+
+
+def read_scalars(logdir: str, tag: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of one scalar tag from a TensorBoard run directory (the event files themselves)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(logdir), size_guidance={"scalars": 0})
+    acc.Reload()
+    if tag not in acc.Tags()["scalars"]:
+        raise KeyError(f"{logdir} has no scalar {tag!r}; it has {sorted(acc.Tags()['scalars'])}")
+    events = acc.Scalars(tag)
+    return np.array([e.step for e in events]), np.array([e.value for e in events])
+
+
+def plot_learning_curves(runs: dict[str, str], tags: tuple[str, ...] = ("train/success_rate_avg201",
+                                                                          "eval/success_rate")):
+    """Several runs' curves side by side, one panel per tag, read back from their TensorBoard event files."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(tags), figsize=(5.5 * len(tags), 3.8), squeeze=False)
+    for ax, tag in zip(axes[0], tags, strict=True):
+        for label, logdir in runs.items():
+            steps, values = read_scalars(logdir, tag)
+            ax.plot(steps, values, marker="o" if tag.startswith("eval/") else None, ms=3, label=label)
+        ax.set_xlabel("training episode")
+        ax.set_title(tag)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend()
+    fig.tight_layout()
+    return fig

@@ -8,7 +8,7 @@ it is saved with ``state_dict`` and travels with collector weight synchronisatio
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -17,7 +17,11 @@ from torchrl.modules import ProbabilisticActor
 
 from navrl.distributions import RedrawnNormal
 
-__all__ = ["ActorCritic", "ActorCriticNet", "ObservationNormalizer", "make_actor_critic"]
+if TYPE_CHECKING:
+    from tensordict.utils import NestedKey
+    from torchrl.data import TensorSpec
+
+__all__ = ["ActorCritic", "ActorCriticNet", "ObservationNormalizer", "actor_critic_modules", "make_actor_critic"]
 
 _ACTIVATIONS = {"softsign": nn.Softsign, "tanh": nn.Tanh, "relu": nn.ReLU}
 
@@ -111,6 +115,20 @@ def make_actor_critic(
     ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the action is the mean.
     """
     net = ActorCriticNet(obs_dim, action_dim, **net_kwargs)
+    policy, value = actor_critic_modules(net, action_spec=action_spec, observation_key=observation_key,
+                                         action_key=action_key)
+    return ActorCritic(net, policy, value)
+
+
+def actor_critic_modules(
+    net: nn.Module, *, action_spec: TensorSpec | None = None, observation_key: NestedKey = "observation",
+    action_key: NestedKey = "action",
+) -> tuple[ProbabilisticActor, TensorDictModule]:
+    """The policy and value views of any module mapping ``observation -> (loc, scale, state_value)``.
+
+    Shared by :func:`make_actor_critic` and the per-run views of stacked networks (``navrl.multirun``), so that a
+    run acts through exactly the modules (and the same ``RedrawnNormal`` noise draws) a single run uses.
+    """
     module = TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale", "state_value"])
     policy = ProbabilisticActor(
         module,
@@ -121,4 +139,4 @@ def make_actor_critic(
         return_log_prob=False,
     )
     value = TensorDictModule(_ValueOnly(net), in_keys=[observation_key], out_keys=["state_value"])
-    return ActorCritic(net, policy, value)
+    return policy, value

@@ -12,6 +12,7 @@ because the learner step is the bottleneck of this algorithm.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -26,7 +27,8 @@ from navrl.episode_storage import Episode, EpisodeStorage
 from navrl.networks import ObservationNormalizer
 from navrl.refer import ReFERSchedule
 
-__all__ = ["DistinctUniformSampler", "EpisodeWriter", "ReFERKeys", "ReFERReplayBuffer", "sample_distinct"]
+__all__ = ["DistinctUniformSampler", "EpisodeWriter", "ReFERKeys", "ReFERReplayBuffer", "complete_distinct",
+           "sample_distinct"]
 
 
 @dataclass
@@ -68,7 +70,15 @@ def sample_distinct(n: int, k: int, generator: torch.Generator | None = None) ->
     """
     if k > n:
         raise ValueError(f"cannot draw {k} distinct steps from {n}")
-    out = torch.randint(n, (k,), generator=generator)
+    return complete_distinct(torch.randint(n, (k,), generator=generator), n, generator)
+
+
+def complete_distinct(draw: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
+    """The rest of :func:`sample_distinct` after its first draw ``draw`` (``k`` values in ``[0, n)``): keep the
+    distinct values, sorted, and top them up from ``generator`` until there are ``k``.  Separate so that stacked
+    runs can make every run's first draw, sort them as one batch and finish only the rows with duplicates."""
+    k = draw.numel()
+    out = draw
     while True:
         out = torch.unique(out)  # sorted
         missing = k - out.numel()
@@ -81,6 +91,11 @@ class DistinctUniformSampler(Sampler):
     """B distinct steps, uniformly over every stored step (ReF-ER samples without replacement)."""
 
     requires_shared_state = False
+
+    @property
+    def generator(self) -> torch.Generator | None:
+        """The generator the draws come from (the buffer's, seeded by its ``seed``)."""
+        return self._rng
 
     def sample(self, storage: EpisodeStorage, batch_size: int) -> tuple[Tensor, dict]:
         return storage.live_slots(sample_distinct(len(storage), batch_size, self._rng)), {}
@@ -239,6 +254,8 @@ class ReFERReplayBuffer(ReplayBuffer):
         obs_norm_weight: weight of each periodic normaliser update (1 for the first, at the start of training).
         seed: seeds the buffer's own ``torch.Generator`` (sampling).
         compile: ``torch.compile`` the two per-step kernels (minibatch gather + targets, post-step update).
+        storage_cls: the :class:`EpisodeStorage` class (or a factory with its signature) to build the memory with,
+            e.g. one whose tensors live in a region shared by stacked runs (``navrl.multirun``).
     """
 
     def __init__(
@@ -262,9 +279,10 @@ class ReFERReplayBuffer(ReplayBuffer):
         keys: ReFERKeys | None = None,
         seed: int = 0,
         compile: bool = False,
+        storage_cls: Callable[..., EpisodeStorage] = EpisodeStorage,
     ):
         self.keys = keys or ReFERKeys()
-        storage = EpisodeStorage(
+        storage = storage_cls(
             capacity, max_episode_steps=max_episode_steps, gamma=gamma, block_size=block_size, compile=compile
         )
         super().__init__(
@@ -369,6 +387,16 @@ class ReFERReplayBuffer(ReplayBuffer):
             sample.get(k.state_value).detach(),
             sample.get(k.retrace_target),
         )
+        self.finish_replay_update(truncated_ends)
+
+    def finish_replay_update(self, truncated_ends: Tensor) -> None:
+        """The rest of :meth:`update_replayed` once the sampled ``rho``/``V`` are stored (``write_replay``):
+        ``V(s_T)`` of the sampled truncated episode ends, then ``beta``, ``c_max`` and the periodic full passes.
+
+        Public so that a caller that stores the replayed fields itself (stacked runs write every run's memory with
+        one batched kernel, ``navrl.multirun``) finishes the step exactly as ``update_replayed`` does.
+        """
+        storage = self._storage
         if truncated_ends.numel() and storage.value_fn is not None:
             storage.refresh_final_values(truncated_ends)
         self.schedule.advance(self.far_fraction)

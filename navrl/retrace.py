@@ -124,29 +124,46 @@ def _compose(ab: Tensor) -> Tensor:
     return torch.stack([a[..., 0] + (prod[..., :-1] * a[..., 1:]).sum(-1), prod[..., -1]], -1)
 
 
-def refresh_blocks_(table: Tensor, blocks: Tensor, offsets: Tensor, layout: tuple[int, int, int]) -> None:
+def refresh_blocks_(
+    table: Tensor, blocks: Tensor, offsets: Tensor, layout: tuple[int, int, int], row_offset: Tensor | None = None
+) -> None:
     """Recompute the summaries of ``blocks`` from the coefficients in ``table`` (see
-    :class:`BlockedLinearRecurrence` for the layout); duplicates write identical values."""
+    :class:`BlockedLinearRecurrence` for the layout); duplicates write identical values.
+
+    ``row_offset`` (same shape as ``blocks``) shifts every table row read and written: with the tables of several
+    recurrences laid end to end in one tensor (stacked runs, ``navrl.multirun``), block ``j`` of the table that
+    starts at row ``o`` is ``(blocks=j, row_offset=o)``, so one call refreshes blocks of every table.
+    """
     first_summary, num_blocks, num_follow = layout
     block_size = offsets.shape[0]
-    rows = (blocks.unsqueeze(-1) * block_size + offsets).flatten()
-    summaries = _compose(table.index_select(0, rows).view(-1, block_size, 2))
-    scratch = num_blocks + num_follow  # the sink block's summary row, never read
-    table.index_copy_(0, first_summary + torch.where(blocks == num_blocks, scratch, blocks), summaries)
-    table.index_copy_(0, first_summary + torch.where(blocks < num_follow, num_blocks + blocks, scratch), summaries)
+    rows = blocks.unsqueeze(-1) * block_size + offsets
+    summary_rows = (torch.where(blocks == num_blocks, num_blocks + num_follow, blocks),  # sink summary: never read
+                    torch.where(blocks < num_follow, num_blocks + blocks, num_blocks + num_follow))
+    if row_offset is not None:
+        rows = rows + row_offset.unsqueeze(-1)
+        summary_rows = tuple(r + row_offset for r in summary_rows)
+    summaries = _compose(table.index_select(0, rows.flatten()).view(-1, block_size, 2))
+    table.index_copy_(0, first_summary + summary_rows[0], summaries)
+    table.index_copy_(0, first_summary + summary_rows[1], summaries)
 
 
-def query_blocked(table: Tensor, slots: Tensor, offsets: Tensor, follow: Tensor, identity: int) -> Tensor:
+def query_blocked(
+    table: Tensor, slots: Tensor, offsets: Tensor, follow: Tensor, identity: int, row_offset: Tensor | None = None
+) -> Tensor:
     """``Q[slots]``: the rest of each slot's block composed with the summaries of the next ``len(follow)`` blocks.
 
     One gather: the block's coefficients at and after the slot (earlier ones replaced by the identity map) and
     the following block summaries (``follow`` holds their table rows relative to the block index).
+    ``row_offset`` (same shape as ``slots``) reads slot ``s`` of the table starting at row ``o`` of a tensor that
+    holds several tables end to end (see :func:`refresh_blocks_`).
     """
     block_size = offsets.shape[0]
     blocks = torch.div(slots, block_size, rounding_mode="floor")
     base = blocks * block_size
     local = torch.where(offsets >= (slots - base).unsqueeze(-1), base.unsqueeze(-1) + offsets, identity)
     index = torch.cat([local, blocks.unsqueeze(-1) + follow], -1)
+    if row_offset is not None:
+        index = index + row_offset.unsqueeze(-1)
     ab = table.index_select(0, index.flatten()).view(index.shape[0], index.shape[1], 2)
     prod = torch.cumprod(ab[..., 1], -1)
     return ab[:, 0, 0] + (prod[:, :-1] * ab[:, 1:, 0]).sum(-1)
@@ -186,6 +203,16 @@ class BlockedLinearRecurrence:
         self.summaries = self.table[self.first_summary : self.first_summary + self.num_blocks]  # ring blocks (view)
         self.offsets = torch.arange(self.block_size)
         self.follow = torch.arange(1, self.num_follow + 1) + self.first_summary
+
+    def bind_(self, table: Tensor) -> None:
+        """Keep the table in ``table`` (same shape; e.g. one run's region of a tensor shared by stacked runs, so
+        that batched kernels can reach every run's recurrence at once).  The current contents are copied over."""
+        if table.shape != self.table.shape:
+            raise ValueError(f"table of shape {tuple(table.shape)} given, {tuple(self.table.shape)} needed")
+        table.copy_(self.table)
+        self.table = table
+        self.ab = table[: self.first_summary]
+        self.summaries = table[self.first_summary : self.first_summary + self.num_blocks]
 
     # -- updates --------------------------------------------------------------------------------------------
     def assign(self, slots: Tensor, a: Tensor, b: Tensor) -> None:

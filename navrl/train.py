@@ -1,8 +1,8 @@
 """Train a navigation swimmer with V-RACER + ReF-ER: the story of every `recipes/train_*.py`.
 
 Read `train` top to bottom like a TorchRL sota-implementation: environment, policy, collector, replay memory,
-loss, optimiser, logger, then one visible loop. `SwimmerConfig` holds every hyper-parameter, with the letter's
-values as defaults; `parse_args` turns it into a command line where each field is a flag.
+loss, optimiser, logger, then one visible loop. `SwimmerConfig` holds every hyper-parameter (the letter's
+V-RACER values are one flag away, `--paper`); `parse_args` turns it into a command line where each field is a flag.
 """
 
 from __future__ import annotations
@@ -39,7 +39,12 @@ EVAL_SEED = 20_210_412  # distinct from every training seed; the same as recipes
 
 @dataclass
 class SwimmerConfig:
-    """Every hyper-parameter of one training run. Defaults: the letter's set-up and the paper-era V-RACER."""
+    """Every hyper-parameter of one training run.
+
+    Defaults: the letter's task and network, with four V-RACER values tuned so that a velocity swimmer trains in
+    about half an hour on two CPU cores (lr, N, N_min and F; see the README, "Training").  `--paper` restores
+    the letter's values (`PAPER`) for all four.
+    """
 
     # what is trained
     sensors: str = field(default="velocity", metadata={"help": "sensor set (see README, sensor table)"})
@@ -50,12 +55,22 @@ class SwimmerConfig:
     envs_per_worker: int = field(default=64, metadata={"help": "swimmers simulated at once in each collector"})
     frames_per_batch: int = field(default=256, metadata={"help": "transitions per collected batch (all workers)"})
     sync_collector: bool = field(default=False, metadata={"help": "MultiSyncCollector instead of MultiAsync"})
+    backend: str = field(default="local", metadata={"help": "collectors as local processes, or as Ray workers "
+                                                            "(needs the extra: pip install -e .[ray])",
+                                                    "choices": ("local", "ray")})
+    ray_address: str = field(default="", metadata={"help": "Ray cluster to join (auto, <head-ip>:6379); empty: a "
+                                                           "local Ray instance starts and stops with the run"})
+    ray_max_restarts: int = field(default=3, metadata={"help": "times the Ray collectors are rebuilt after a worker "
+                                                               "dies; 0 stops the run at the first death"})
     # V-RACER / ReF-ER (algorithm.md)
     batch_size: int = field(default=256, metadata={"help": "B, minibatch of distinct replayed steps"})
-    frames_per_gradient_step: float = field(default=1.0, metadata={"help": "F, observed transitions per step"})
-    memory_size: int = field(default=2**18, metadata={"help": "N, replay memory capacity in steps"})
-    warmup_frames: int = field(default=2**15, metadata={"help": "N_min, memory size before the first step"})
-    lr: float = field(default=1e-4, metadata={"help": "Adam learning rate (annealed as lr / (1 + A k))"})
+    frames_per_gradient_step: float = field(default=2.0, metadata={"help": "F, observed transitions per step "
+                                                                              "(letter: 1, see --paper)"})
+    memory_size: int = field(default=2**16, metadata={"help": "N, replay memory capacity in steps (letter: 2^18)"})
+    warmup_frames: int = field(default=2**13, metadata={"help": "N_min, memory size before the first step "
+                                                                 "(letter: 2^15)"})
+    lr: float = field(default=5e-4, metadata={"help": "Adam learning rate, annealed as lr / (1 + A k) "
+                                                      "(letter: 1e-4)"})
     gamma: float = field(default=0.995, metadata={"help": "discount"})
     c_max: float = field(default=4.0, metadata={"help": "C of c_max(k) = 1 + C / (1 + A k)"})
     far_tolerance: float = field(default=0.1, metadata={"help": "D, target far-policy fraction"})
@@ -87,9 +102,20 @@ class SwimmerConfig:
         return {"hidden": tuple(self.hidden), "activation": self.activation, "init_scale": self.init_std}
 
 
+#: the letter's (paper-era smarties) V-RACER values, one flag away from the defaults: `--paper`
+PAPER = {"lr": 1e-4, "memory_size": 2**18, "frames_per_gradient_step": 1.0, "batch_size": 256,
+         "warmup_frames": 2**15}
+
+
 def parse_args(defaults: SwimmerConfig, argv: list[str] | None = None, description: str | None = None) -> SwimmerConfig:
-    """A command line with one flag per `SwimmerConfig` field, defaulting to `defaults`."""
+    """A command line with one flag per `SwimmerConfig` field, defaulting to `defaults`.
+
+    `--paper` switches the algorithm's hyper-parameters to the letter's values (`PAPER`); flags given explicitly
+    still win.
+    """
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--paper", action="store_true",
+                   help="use the letter's V-RACER values: " + ", ".join(f"{k}={v:g}" for k, v in PAPER.items()))
     for f in dataclasses.fields(SwimmerConfig):
         flag = "--" + f.name.replace("_", "-")
         value = getattr(defaults, f.name)
@@ -98,9 +124,13 @@ def parse_args(defaults: SwimmerConfig, argv: list[str] | None = None, descripti
         elif isinstance(value, tuple):
             p.add_argument(flag, type=int, nargs="+", default=list(value), help=f.metadata["help"])
         else:
-            p.add_argument(flag, type=type(value), default=value, help=f.metadata["help"])
+            p.add_argument(flag, type=type(value), default=value, help=f.metadata["help"],
+                           choices=f.metadata.get("choices"))
     args = p.parse_args(argv)
-    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items()}
+    if args.paper:
+        p.set_defaults(**PAPER)
+        args = p.parse_args(argv)
+    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items() if k != "paper"}
     return dataclasses.replace(defaults, **values)
 
 
@@ -111,11 +141,31 @@ def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu") ->
     return TransformedEnv(env, RewardSum())
 
 
+def check_backend(cfg: SwimmerConfig) -> None:
+    """Reject a backend this install or config cannot run, before a run directory is written."""
+    if cfg.backend not in ("local", "ray"):
+        raise ValueError(f"unknown backend {cfg.backend!r}: choose local or ray")
+    if cfg.backend == "ray":
+        from .distributed import require_ray
+
+        require_ray()
+        if cfg.workers < 1:
+            raise ValueError("--backend ray runs the collectors as Ray workers: it needs --workers >= 1")
+
+
 def make_collector(cfg: SwimmerConfig, policy, seed: int):
-    """In-process `Collector` for workers = 0, else a multi-process collector with atomic weight sync."""
+    """In-process `Collector` for workers = 0, else a multi-process collector with atomic weight sync; with
+    `backend="ray"`, TorchRL's Ray collector workers (see `navrl.distributed.RayCollectorGroup`)."""
     from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
+    if cfg.backend == "ray":
+        from .distributed import RayCollectorGroup
+
+        return RayCollectorGroup(partial(make_env, cfg.sensors, cfg.envs_per_worker), policy,
+                                 num_workers=cfg.workers, frames_per_batch=cfg.frames_per_batch, seed=seed,
+                                 sync=cfg.sync_collector, address=cfg.ray_address or None,
+                                 max_restarts=cfg.ray_max_restarts, name=f"navrl/{cfg.run_name}")
     kwargs = dict(frames_per_batch=cfg.frames_per_batch, total_frames=-1, auto_register_policy_transforms=False)
     if cfg.workers == 0:
         return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed), policy, **kwargs)
@@ -136,13 +186,14 @@ def finished_episodes(data: TensorDictBase) -> dict[str, torch.Tensor]:
 # ---------------------------------------------------------------------------------------------------- training
 def train(cfg: SwimmerConfig) -> dict:
     """Train one swimmer; returns the final evaluation summary (also written to <run>/summary.json)."""
+    check_backend(cfg)
     run_dir = Path(cfg.out_dir) / cfg.run_name
     ckpt_path = run_dir / "checkpoint.pt"
     if run_dir.exists() and any(run_dir.iterdir()) and not cfg.resume:
         raise FileExistsError(f"{run_dir} holds a run; pass --resume to continue it or --name to start another")
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    if cfg.workers > 0:
+    if cfg.workers > 0 and cfg.backend == "local":
         mp.set_start_method("fork", force=True)  # 0.1 s worker start instead of spawn's ~4 s
     torch.set_num_threads(cfg.threads)
     task = NavigationConfig()
@@ -192,15 +243,7 @@ def train(cfg: SwimmerConfig) -> dict:
         }, kind="training")
 
     def periodic_evaluation(step: int) -> dict:
-        res = evaluate(eval_env, ac.policy, cfg.eval_episodes, seed=EVAL_SEED)
-        tt = res.trip_time_stats()
-        logger.log_scalar("eval/success_rate", res.success_rate, step=step)
-        logger.log_scalar("eval/trip_time_mean", tt["mean"] if res.success.any() else 0.0, step=step)
-        for k, v in res.failure_breakdown().items():
-            logger.log_scalar(f"eval/outcome_{k}", v, step=step)
-        logger.log_figure("eval/trajectories", plot_evaluation(res, eval_env.flow, task), step=step)
-        logger.log_figure("eval/heading_field", plot_heading_field(ac.policy, cfg.sensors), step=step)
-        return res.summary()
+        return log_periodic_evaluation(logger, eval_env, ac.policy, cfg.sensors, cfg.eval_episodes, task, step)
 
     # 7. the loop
     t0, frames0, steps0 = time.perf_counter(), trainer.frames, trainer.steps_done
@@ -251,12 +294,28 @@ def train(cfg: SwimmerConfig) -> dict:
         "run": cfg.run_name, "sensors": cfg.sensors, "seed": cfg.seed, "episodes": record.count,
         "frames": trainer.frames, "gradient_steps": trainer.steps_done, "wall_seconds_this_session": wall,
         "frames_per_second": (trainer.frames - frames0) / wall, "gradient_steps_per_second":
-        (trainer.steps_done - steps0) / wall, "resumes": resumes, "evaluation": res.summary(),
+        (trainer.steps_done - steps0) / wall, "resumes": resumes, "backend": cfg.backend,
+        "collector_restarts": getattr(collector, "restarts", 0), "evaluation": res.summary(),
     }
     logger.log_scalar("final/success_rate", res.success_rate, step=record.count)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     logger.experiment.flush()
     return summary
+
+
+def log_periodic_evaluation(logger, env: CylinderNavigationEnv, policy, sensors: str, episodes: int,
+                            task: NavigationConfig, step: int) -> dict:
+    """Deterministic evaluation on the common evaluation episodes, logged as scalars and two figures (shared by
+    the single and the stacked runs, `navrl.multirun`)."""
+    res = evaluate(env, policy, episodes, seed=EVAL_SEED)
+    tt = res.trip_time_stats()
+    logger.log_scalar("eval/success_rate", res.success_rate, step=step)
+    logger.log_scalar("eval/trip_time_mean", tt["mean"] if res.success.any() else 0.0, step=step)
+    for k, v in res.failure_breakdown().items():
+        logger.log_scalar(f"eval/outcome_{k}", v, step=step)
+    logger.log_figure("eval/trajectories", plot_evaluation(res, env.flow, task), step=step)
+    logger.log_figure("eval/heading_field", plot_heading_field(policy, sensors), step=step)
+    return res.summary()
 
 
 def log_diagnostics(logger, trainer: VRACERTrainer, out: TensorDictBase, step: int, frames_per_s: float,

@@ -23,9 +23,19 @@ from navrl.loss import VRACERLoss
 from navrl.refer import annealed
 from navrl.replay import ReFERReplayBuffer
 
-__all__ = ["VRACERTrainer", "evaluate_policy"]
+__all__ = ["VRACERTrainer", "evaluate_policy", "gradient_steps_owed"]
 
 _LOSS_KEYS = ("loss_policy", "loss_value", "loss_kl")
+
+
+def gradient_steps_owed(
+    buffer: ReFERReplayBuffer, frames: int, steps_done: int, warmup_frames: int, frames_per_gradient_step: float
+) -> int:
+    """Gradient steps owed after ``frames`` observed transitions: none until the memory holds ``warmup_frames``
+    (N_min) steps, then ``(frames - N_min) / F - steps_done``.  One rule for single and stacked runs."""
+    if len(buffer) < warmup_frames and not buffer.training_started:
+        return 0
+    return max(int((frames - warmup_frames) / frames_per_gradient_step) - steps_done, 0)
 
 
 class VRACERTrainer:
@@ -74,10 +84,8 @@ class VRACERTrainer:
         self.buffer.extend(data)
         self.frames += data.numel()
         self.episode_returns.extend(self.buffer.pop_completed_returns())
-        if len(self.buffer) < self.warmup_frames and not self.buffer.training_started:
-            return 0
-        owed = int((self.frames - self.warmup_frames) / self.frames_per_gradient_step) - self.steps_done
-        return max(owed, 0)
+        return gradient_steps_owed(self.buffer, self.frames, self.steps_done, self.warmup_frames,
+                                   self.frames_per_gradient_step)
 
     def step(self) -> TensorDictBase:
         """One gradient step; returns the loss TensorDict (losses and diagnostics)."""

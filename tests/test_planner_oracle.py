@@ -22,13 +22,7 @@ RHO = 1.0 / 12.0
 DT = 0.3
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The CI box has two cores shared with other jobs; one thread avoids oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def current(x, y, t):

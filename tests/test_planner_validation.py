@@ -27,13 +27,7 @@ H = 0.05  # default test resolution
 TOL = 0.01
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """The CI box has two cores shared with other jobs; one thread avoids oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def solve_case(case, h: float = H, order: int = 2, obstacles=(), needed=True) -> TimeToReach:

@@ -19,13 +19,7 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from navrl.networks import make_actor_critic
 from navrl.replay import ReFERReplayBuffer, sample_distinct
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 class WalkEnv(EnvBase):

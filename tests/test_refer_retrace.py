@@ -26,12 +26,7 @@ TRUNCATED_Q = [27.515125, 38.9225, 41.025, 49.0]  # with V(s_T) = 50
 FINAL_VALUE = 50.0
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_hand_computed_pure_function():

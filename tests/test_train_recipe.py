@@ -75,6 +75,15 @@ def test_command_line_overrides_every_field():
         ("vorticity", 3, 50, False, (64, 64), 0)
 
 
+def test_paper_flag_restores_the_letters_values_and_explicit_flags_win():
+    from navrl.train import PAPER
+
+    cfg = parse_args(SwimmerConfig(lr=5e-4, memory_size=2**16, frames_per_gradient_step=2.0), ["--paper"])
+    assert all(getattr(cfg, k) == v for k, v in PAPER.items())
+    cfg = parse_args(SwimmerConfig(lr=5e-4), ["--paper", "--lr", "3e-4"])
+    assert cfg.lr == 3e-4 and cfg.memory_size == PAPER["memory_size"]
+
+
 def test_sigkill_then_resume_continues_without_gaps(tmp_path):
     """Kill a run with SIGKILL after its first checkpoint, resume it, and read the TensorBoard curves back."""
     args = [sys.executable, str(ROOT / "recipes/train_flow_blind.py"), "--out-dir", str(tmp_path), "--name", "r",

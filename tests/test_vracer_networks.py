@@ -10,13 +10,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from navrl.distributions import RedrawnNormal
 from navrl.networks import ActorCriticNet, make_actor_critic
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_initial_outputs_and_state_dict():

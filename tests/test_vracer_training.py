@@ -22,12 +22,7 @@ from navrl.training import VRACERTrainer, evaluate_policy
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _setup(frames, warmup, frames_per_step=1.0, lr_anneal=5e-7, logger=None, seed=0):

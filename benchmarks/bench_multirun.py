@@ -1,0 +1,302 @@
+"""K stacked runs (`navrl.multirun`) versus the same K runs one after another, on this machine's CPU.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_multirun.py                       # K = 1, 2, 5, 15
+    OMP_NUM_THREADS=1 python benchmarks/bench_multirun.py --ks 1 5 --e2e-episodes 0   # learner only
+
+Every run uses `SwimmerConfig()`'s defaults read at run time (B, memory, network, compile, fused Adam), with
+`workers=0` (in-process collection: what stacked runs do and what they equal).  Three measurements:
+
+1. learner, the steady state of a long run.  Each memory is warmed with real collected episodes to `N_min`
+   (the default warm-up), then `--steps` gradient steps are timed: a single run's `VRACERTrainer.step()` (the
+   step `train` runs) versus one `StackedVRACER.step()` over K runs.  "Sequential" throughput of K runs done one
+   after another is the single run's rate; reported is gradient steps/s summed over runs and the ratio.
+2. end to end, a short budget (`--e2e-episodes` per run): `train(cfg)` for each config one after another versus
+   `train_many(configs)`, wall time including start-up, compilation, warm-up collection and the final
+   evaluation; transitions/s, episodes/s and gradient steps/s summed over runs.
+3. variants of the stacked step at the largest K (and, with `--stacked-threads 2`, every K's stacked step with
+   two torch threads: stacked runs collect in-process, so the second core is free while they learn): eager versus
+   compiled, fused versus foreach Adam, the `torch.func.vmap` network versus hand-written `baddbmm` layers; and
+   the single step eager versus compiled.
+
+Timings interleave where it matters and report the best of `--rounds`, so a loaded machine (other jobs on the
+two cores) biases the variants alike; the load average is printed with the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from navrl.loss import VRACERLoss
+from navrl.multirun import MultiRunTrainer, StackedAdam, train_many
+from navrl.multirun import learner as learner_module
+from navrl.networks import make_actor_critic
+from navrl.refer import vracer_terms
+from navrl.replay import ReFERReplayBuffer
+from navrl.train import SwimmerConfig, make_collector, train
+from navrl.training import VRACERTrainer
+
+
+def base_config(args, **overrides) -> SwimmerConfig:
+    return dataclasses.replace(SwimmerConfig(), sensors=args.sensors, workers=0, progress=False, eval_every=10**9,
+                               checkpoint_every=10**9, **overrides)
+
+
+# ------------------------------------------------------------------------------------------------ 1. learner
+def single_learner(cfg: SwimmerConfig) -> VRACERTrainer:
+    """The learner `train(cfg)` builds (same factories and arguments), its memory warmed to N_min."""
+    task = NavigationConfig()
+    torch.manual_seed(cfg.seed)
+    probe = CylinderNavigationEnv(1, sensors=cfg.sensors)
+    ac = make_actor_critic(probe.swimmers.obs_dim, 1, **cfg.net_kwargs())
+    buffer = ReFERReplayBuffer(
+        capacity=cfg.memory_size, batch_size=cfg.batch_size, max_episode_steps=task.max_steps, gamma=cfg.gamma,
+        clip=cfg.c_max, anneal=cfg.anneal, tolerance=cfg.far_tolerance, eta=cfg.lr, value_network=ac.value,
+        obs_normalizer=ac.net.normalizer, seed=cfg.seed, compile=cfg.compile,
+    )
+    loss = VRACERLoss(ac.net, kl_direction=cfg.kl_direction, compile=cfg.compile)
+    optimizer = torch.optim.Adam(ac.net.parameters(), lr=cfg.lr, fused=True)
+    trainer = VRACERTrainer(None, buffer, loss, optimizer, frames_per_gradient_step=cfg.frames_per_gradient_step,
+                            warmup_frames=cfg.warmup_frames, lr_anneal=cfg.anneal, logger=None, log_interval=0)
+    collector = make_collector(cfg, ac.policy, seed=cfg.seed)
+    for data in collector:
+        if trainer.observe(data):
+            break
+    collector.shutdown()
+    return trainer
+
+
+def stacked_learner(configs: list[SwimmerConfig]) -> MultiRunTrainer:
+    """A `MultiRunTrainer` whose memories are warmed to N_min (collection only, no steps)."""
+    trainer = MultiRunTrainer(configs, progress=False)
+    while min(r.owed for r in trainer.runs) == 0:
+        trainer.collect()
+    return trainer
+
+
+def time_calls(fn, n: int, warmup: int) -> float:
+    for _ in range(warmup):
+        fn()
+    t = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t) / n
+
+
+def bench_learner(args, tmp: Path) -> dict:
+    out = {}
+    single = {}
+    for compiled in (True, False):
+        cfg = base_config(args, seed=0, compile=compiled)
+        single[compiled] = single_learner(cfg)
+    stacks = {}
+    for k in args.ks:
+        cfgs = [base_config(args, seed=s, out_dir=str(tmp / f"learner_k{k}")) for s in range(k)]
+        stacks[k] = stacked_learner(cfgs)
+    rounds: dict[str, list[float]] = {}
+    for _ in range(args.rounds):  # interleaved: load changes bias every variant alike
+        for compiled, trainer in single.items():
+            rounds.setdefault(f"single_{'compiled' if compiled else 'eager'}", []).append(
+                time_calls(trainer.step, args.steps, args.warmup_steps))
+        for k, st in stacks.items():
+            everyone = list(range(k))
+            rounds.setdefault(f"stacked_k{k}", []).append(
+                time_calls(lambda st=st, everyone=everyone: st.learner.step(everyone), args.steps, args.warmup_steps))
+            if args.stacked_threads:  # stacked runs collect in-process: the learner may use the second core
+                threads = torch.get_num_threads()
+                torch.set_num_threads(args.stacked_threads)
+                rounds.setdefault(f"stacked_k{k}_threads", []).append(time_calls(
+                    lambda st=st, everyone=everyone: st.learner.step(everyone), args.steps, args.warmup_steps))
+                torch.set_num_threads(threads)
+    best = {name: min(v) for name, v in rounds.items()}
+    sequential = 1.0 / best["single_compiled"]  # the default single run (compile=True, fused Adam)
+    out["single_steps_per_s"] = {"compiled": sequential, "eager": 1.0 / best["single_eager"]}
+    out["stacked"] = {}
+    for k in args.ks:
+        rate = k / best[f"stacked_k{k}"]
+        out["stacked"][k] = {"ms_per_stacked_step": 1e3 * best[f"stacked_k{k}"], "gradient_steps_per_s": rate,
+                             "sequential_gradient_steps_per_s": sequential, "ratio_vs_sequential": rate / sequential}
+        if args.stacked_threads:
+            rate_t = k / best[f"stacked_k{k}_threads"]
+            out["stacked"][k].update({"threads": args.stacked_threads, "gradient_steps_per_s_threads": rate_t,
+                                      "ratio_vs_sequential_threads": rate_t / sequential})
+    out["variants"] = bench_variants(args, stacks[max(args.ks)], max(args.ks))
+    for st in stacks.values():
+        st.close()
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ 3. variants
+def baddbmm_core(batched_net, params, buffers, observation, action, behavior_loc, behavior_scale, retrace_target,
+                 beta, c_max, kl_direction):
+    """The stacked core with the MLP written as `baddbmm` layers (the alternative to `vmap`; same math)."""
+    x = (observation - buffers["normalizer.loc"].unsqueeze(1)) / buffers["normalizer.scale"].unsqueeze(1)
+    layers = sorted({name.rsplit(".", 1)[0] for name in params if name.startswith("trunk.")}, key=lambda s: int(
+        s.split(".")[1]))
+    for name in layers:
+        x = F.softsign(torch.baddbmm(params[name + ".bias"].unsqueeze(1), x,
+                                     params[name + ".weight"].transpose(1, 2)))
+    out = torch.baddbmm(params["head.bias"].unsqueeze(1), x, params["head.weight"].transpose(1, 2))
+    a = action.shape[-1]
+    loc, scale, value = out[..., :a], F.softplus(out[..., a : 2 * a]), out[..., 2 * a :].squeeze(-1)
+    t = vracer_terms(value, loc, scale, action, behavior_loc, behavior_scale, retrace_target, beta, c_max,
+                     kl_direction)
+    return (t["policy"].mean(-1), t["value"].mean(-1), t["kl"].mean(-1), t["importance_weight"], value.detach(),
+            t["importance_weight"].mean(-1), 1.0 - t["near"].mean(-1), t["divergence"].mean(-1),
+            t["error"].square().mean(-1), scale.detach().flatten(1).mean(-1))
+
+
+def bench_variants(args, st: MultiRunTrainer, k: int) -> dict:
+    """Swap pieces of one warmed stacked learner and time each (best of rounds, interleaved)."""
+    if args.sensors not in ("velocity", "vorticity", "flow_blind") or SwimmerConfig().activation != "softsign":
+        return {}
+    learner = st.learner
+    everyone = list(range(k))
+    eager, compiled = learner._eager, learner._compiled
+    if compiled is eager:  # the defaults say no compile: build the compiled kernels to compare
+        compiled = (torch.compile(learner_module.stacked_vracer_core),
+                    torch.compile(learner_module.arena_gather, options={"assert_indirect_indexing": False}),
+                    torch.compile(learner_module.arena_replay_update))
+    fused_adam, foreach_adam = learner.optimizer, StackedAdam(learner.stack.parameters(), lr=learner.base_lr,
+                                                              fused=False)
+    bmm_compiled = torch.compile(baddbmm_core)
+    variants = {
+        "compiled (default), vmap, fused Adam": (compiled, fused_adam),
+        "eager, vmap, fused Adam": (eager, fused_adam),
+        "compiled, vmap, foreach Adam": (compiled, foreach_adam),
+        "compiled core only (memory kernels eager)": ((compiled[0], eager[1], eager[2]), fused_adam),
+        "compiled, baddbmm layers, fused Adam": ((bmm_compiled, compiled[1], compiled[2]), fused_adam),
+        "eager, baddbmm layers, fused Adam": ((baddbmm_core, eager[1], eager[2]), fused_adam),
+    }
+    learner._compiled_ready = True
+    rounds: dict[str, list[float]] = {}
+    for _ in range(args.rounds):
+        for name, (kernels, optimizer) in variants.items():
+            learner._compiled, learner.optimizer = kernels, optimizer
+            rounds.setdefault(name, []).append(time_calls(lambda: learner.step(everyone), args.steps,
+                                                          args.warmup_steps))
+    learner._compiled, learner.optimizer = compiled, fused_adam
+    return {name: {"ms_per_stacked_step": 1e3 * min(v), "gradient_steps_per_s": k / min(v)}
+            for name, v in rounds.items()}
+
+
+# ------------------------------------------------------------------------------------------------ 2. end to end
+def bench_end_to_end(args, tmp: Path) -> dict:
+    out = {}
+    for k in args.e2e_ks or args.ks:
+        cfgs = lambda root, k=k: [base_config(args, seed=s, episodes=args.e2e_episodes,  # noqa: E731
+                                              final_eval_episodes=args.e2e_eval_episodes, out_dir=str(root))
+                                  for s in range(k)]
+        root = tmp / f"e2e_k{k}"
+        t = time.perf_counter()
+        singles = [train(c) for c in cfgs(root / "sequential")]
+        sequential = time.perf_counter() - t
+        t = time.perf_counter()
+        stacked = train_many(cfgs(root / "stacked"))
+        together = time.perf_counter() - t
+
+        def totals(summaries, wall):
+            return {"wall_s": wall, "episodes": sum(s["episodes"] for s in summaries),
+                    "transitions": sum(s["frames"] for s in summaries),
+                    "gradient_steps": sum(s["gradient_steps"] for s in summaries),
+                    "episodes_per_s": sum(s["episodes"] for s in summaries) / wall,
+                    "transitions_per_s": sum(s["frames"] for s in summaries) / wall,
+                    "gradient_steps_per_s": sum(s["gradient_steps"] for s in summaries) / wall}
+
+        seq, stk = totals(singles, sequential), totals(stacked, together)
+        out[k] = {"sequential": seq, "stacked": stk, "ratio_wall": sequential / together,
+                  "same_results": all(a["evaluation"]["success_rate"] == b["evaluation"]["success_rate"]
+                                      and a["episodes"] == b["episodes"]
+                                      for a, b in zip(singles, stacked, strict=True)),
+                  "stacked_phase_seconds": stacked[0].get("stacked_phase_seconds")}
+        shutil.rmtree(root, ignore_errors=True)
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 5, 15], help="numbers of stacked runs")
+    p.add_argument("--sensors", default="velocity")
+    p.add_argument("--steps", type=int, default=100, help="timed gradient steps per round (learner)")
+    p.add_argument("--warmup-steps", type=int, default=10, help="untimed steps before each round (compiles)")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--e2e-episodes", type=int, default=500, help="episodes per run end to end (0: skip)")
+    p.add_argument("--e2e-ks", type=int, nargs="+", default=None, help="numbers of stacked runs end to end "
+                                                                         "(default: --ks)")
+    p.add_argument("--e2e-eval-episodes", type=int, default=100, help="final evaluation episodes per run")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--stacked-threads", type=int, default=0,
+                   help="also time the stacked learner step with this many torch threads (0: skip)")
+    p.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_multirun_"))
+    started = time.perf_counter()
+    results = {"machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                           "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+                           "load_average_at_start": os.getloadavg()},
+               "defaults": {k: v for k, v in dataclasses.asdict(SwimmerConfig()).items()
+                            if k in ("batch_size", "memory_size", "warmup_frames", "hidden", "activation", "compile",
+                                     "envs_per_worker", "frames_per_batch")}}
+    try:
+        results["learner"] = bench_learner(args, tmp)
+        if args.e2e_episodes > 0:
+            results["end_to_end"] = bench_end_to_end(args, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    results["machine"]["load_average_at_end"] = os.getloadavg()
+    results["wall_s"] = time.perf_counter() - started
+    report(results)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2, default=str))
+    return results
+
+
+def report(res: dict) -> None:
+    m = res["machine"]
+    print(f"torch {m['torch']}, {m['cores']} cores, {m['torch_threads']} torch thread(s); load average "
+          f"{m['load_average_at_start'][0]:.1f} at start, {m['load_average_at_end'][0]:.1f} at end")
+    lr = res["learner"]
+    s = lr["single_steps_per_s"]
+    print(f"\nlearner steady state (memory at N_min = {res['defaults']['warmup_frames']}, B = "
+          f"{res['defaults']['batch_size']}): single run {s['compiled']:.0f} steps/s compiled (default), "
+          f"{s['eager']:.0f} eager")
+    print(f"{'K':>3} {'ms/stacked step':>16} {'steps/s (sum)':>14} {'sequential':>11} {'ratio':>6}")
+    for k, v in lr["stacked"].items():
+        threads = (f"   with {v['threads']} threads: {v['gradient_steps_per_s_threads']:.0f} steps/s, "
+                   f"{v['ratio_vs_sequential_threads']:.2f}x") if "threads" in v else ""
+        print(f"{k:>3} {v['ms_per_stacked_step']:>16.2f} {v['gradient_steps_per_s']:>14.0f} "
+              f"{v['sequential_gradient_steps_per_s']:>11.0f} {v['ratio_vs_sequential']:>5.2f}x{threads}")
+    if lr.get("variants"):
+        print(f"\nstacked step variants at K = {max(int(k) for k in lr['stacked'])}:")
+        for name, v in lr["variants"].items():
+            print(f"  {name:45s} {v['ms_per_stacked_step']:7.2f} ms  {v['gradient_steps_per_s']:6.0f} steps/s")
+    if "end_to_end" in res:
+        print("\nend to end (short budget; includes start-up, compile, warm-up collection, final evaluation):")
+        print(f"{'K':>3} {'seq wall s':>10} {'stacked wall s':>14} {'ratio':>6} {'transitions/s seq':>18} "
+              f"{'stacked':>8} {'episodes/s seq':>15} {'stacked':>8} {'grad steps/s seq':>17} {'stacked':>8} same")
+        for k, v in res["end_to_end"].items():
+            a, b = v["sequential"], v["stacked"]
+            print(f"{k:>3} {a['wall_s']:>10.1f} {b['wall_s']:>14.1f} {v['ratio_wall']:>5.2f}x "
+                  f"{a['transitions_per_s']:>18.0f} {b['transitions_per_s']:>8.0f} {a['episodes_per_s']:>15.1f} "
+                  f"{b['episodes_per_s']:>8.1f} {a['gradient_steps_per_s']:>17.0f} {b['gradient_steps_per_s']:>8.0f}"
+                  f" {v['same_results']}")
+        if res["defaults"]["compile"]:
+            print("same: equal episode counts and final success rates; with compile=True (the default) stacked and "
+                  "single runs agree to floating-point noise, not bit for bit, so False is expected")
+    print(f"\nbenchmark wall time {res['wall_s'] / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()

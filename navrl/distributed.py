@@ -1,0 +1,459 @@
+"""Past one machine: TorchRL's Ray collectors for one run, and one Ray task per run for sweeps.
+
+Two ways to use a Ray cluster, both behind an optional extra (``pip install -e .[ray]``):
+
+* ``--backend ray`` (:class:`RayCollectorGroup`, built by :func:`navrl.train.make_collector`): the collectors are
+  TorchRL's own Ray workers (``Collector(backend="ray")``, i.e. :class:`~torchrl.collectors.distributed.RayCollector`)
+  and policy weights travel through TorchRL's :class:`~torchrl.weight_update.RayWeightSyncScheme`; the learner, the
+  ReF-ER memory and the loss stay in the driver.  The group adds what this recipe needs on top: trajectory ids that
+  are unique across workers, weight pushes that do not stall an asynchronous collection, and restarts of the
+  workers when one dies.
+* :func:`run_on_ray`: one :func:`navrl.train.train` per Ray task, for sweeps and the reproduction study, each run
+  writing its own directory.
+
+Nothing here imports Ray at module level, so the core install can import :mod:`navrl.train` without it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import socket
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from functools import partial
+from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+
+if TYPE_CHECKING:
+    from navrl.train import SwimmerConfig
+
+__all__ = [
+    "RAY_INSTALL_HINT", "CollectorWorkerError", "RayCollectorGroup", "RayRuntime", "SweepError", "WorkerTag",
+    "require_ray", "run_on_ray",
+]
+
+log = logging.getLogger(__name__)
+
+RAY_INSTALL_HINT = "pip install -e .[ray]"
+CPUS_PER_WORKER = 1  # one env batch and one policy copy per collector actor: single-threaded work
+RESTART_SEED_STRIDE = 104_729  # env seeds of restarted workers: far from every other worker's seed
+ENDLESS = 2**62  # RayCollector (TorchRL 0.15) treats total_frames=-1 as "zero frames", not as endless
+LOCAL_OBJECT_STORE_BYTES = 256 * 1024**2  # batches are a few hundred kB; Ray's default is 30 % of RAM
+
+
+def require_ray() -> ModuleType:
+    """Import Ray or fail with the command that installs it (Ray is an optional extra of navrl)."""
+    try:
+        import ray
+    except ImportError as err:
+        raise ImportError(
+            f"--backend ray (and run_on_ray) need Ray, which is an optional extra of navrl. Install it with:\n"
+            f"    {RAY_INSTALL_HINT}\n(or: pip install 'ray[default]>=2.61,<2.62'). The default --backend local "
+            f"needs nothing more."
+        ) from err
+    return ray
+
+
+class RayRuntime:
+    """A handle on Ray for one recipe: connect to ``address``, reuse this process's Ray, or start a local instance.
+
+    Why a class and not ``ray.init`` inline: whoever starts Ray must stop it (a recipe run without ``--ray-address``
+    leaves no Ray processes behind), and nobody else may (a test or sweep that initialised Ray keeps it across
+    runs; a restart of the collectors must not take Ray down with it).
+    """
+
+    def __init__(self, address: str | None = None, *, num_cpus: int | None = None) -> None:
+        self.address = address or None
+        self.num_cpus = num_cpus
+        self.owned = False
+
+    def start(self) -> RayRuntime:
+        ray = require_ray()
+        if ray.is_initialized():  # the caller's Ray (a sweep task, a test, a notebook): use it, never stop it
+            return self
+        if self.address is None:
+            # address="local": a fresh instance even when RAY_ADDRESS points elsewhere; no dashboard (it costs a
+            # core's worth of start-up on a laptop; `ray start --head` gives one); a small object store.
+            ray.init(address="local", num_cpus=self.num_cpus, include_dashboard=False,
+                     object_store_memory=LOCAL_OBJECT_STORE_BYTES)
+        else:
+            ray.init(address=self.address)
+        self.owned = True
+        return self
+
+    def stop(self) -> None:
+        if self.owned:
+            import ray
+
+            ray.shutdown()
+            self.owned = False
+
+
+@contextmanager
+def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> Iterator[RayRuntime]:
+    """``with ray_runtime(...)``: :class:`RayRuntime` started on entry and stopped (if started here) on exit."""
+    runtime = RayRuntime(address, num_cpus=num_cpus).start()
+    try:
+        yield runtime
+    finally:
+        runtime.stop()
+
+
+# ---------------------------------------------------------------------------------------------------- collectors
+class CollectorWorkerError(RuntimeError):
+    """A Ray collector worker died or raised, and the run cannot go on (no restart left, or restarting is futile)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkerTag:
+    """Post-processing run inside each Ray worker: tag the batch with its worker and make trajectory ids global.
+
+    Why: every Ray worker holds its own TorchRL ``Collector``, whose trajectory counter starts at 0, so two workers
+    (or a worker and its restarted successor) hand out the same ``("collector", "traj_ids")``.  The ReF-ER
+    :class:`~navrl.replay.EpisodeWriter` assembles episodes by that id and would splice steps of different
+    episodes together.  Local multi-process collectors share one counter and do not need this.  The worker-local
+    id (an int32 counter) stays in the low 32 bits; the slot ``generation * num_workers + worker`` goes above.
+    ``("collector", "worker")`` tells the driver which worker a batch came from.
+    """
+
+    worker: int
+    num_workers: int
+    generation: int = 0
+
+    def __call__(self, data: TensorDictBase) -> TensorDictBase:
+        slot = self.generation * self.num_workers + self.worker
+        ids = data.get(("collector", "traj_ids")).to(torch.int64)
+        data.set(("collector", "traj_ids"), ids + (slot << 32))
+        data.set(("collector", "worker"), torch.full(data.shape, self.worker, dtype=torch.int64))
+        return data
+
+
+class RayWorkerCollector(Collector):
+    """TorchRL's single-process ``Collector``, as run inside each Ray actor; only its ``repr`` differs.
+
+    Why: Ray prefixes every line an actor prints with the actor's ``repr``, and ``Collector``'s is the whole
+    env-and-policy tree (about 30 lines per log line).
+    """
+
+    def __repr__(self) -> str:
+        # the WorkerTag post-processing knows the worker (TorchRL's Ray collector leaves `worker_idx` unset)
+        tag = getattr(self, "postproc", None)
+        if isinstance(tag, WorkerTag):
+            return f"RayWorkerCollector(worker={tag.worker}, generation={tag.generation})"
+        return "RayWorkerCollector()"
+
+
+class RayCollectorGroup:
+    """``num_workers`` TorchRL Ray collector workers behind the interface the training loop uses.
+
+    The loop is the local one: ``for data in group: ...; group.update_policy_weights_()``; ``group.shutdown()``.
+    Collection, transport and weight sync are TorchRL's (``Collector(backend="ray")`` with a
+    :class:`~torchrl.weight_update.RayWeightSyncScheme`); this class adds:
+
+    * :class:`WorkerTag` in each worker, so trajectory ids are unique across workers and restarts;
+    * weight pushes that match the collection mode: with ``sync=False`` only the worker whose batch was just
+      consumed is updated (it is idle until the loop asks for the next batch; the others are mid-batch, and a push
+      to them would block the learner until their batch ends -- they get theirs when their batch arrives); with
+      ``sync=True`` all workers are idle after a batch and all are updated;
+    * fault handling: a worker that dies (process killed, node lost, out of memory) is reported with Ray's error,
+      the whole group is rebuilt with fresh env seeds and the driver's current weights, and iteration goes on, at
+      most ``max_restarts`` times; then, or at once for errors a restart would repeat (an exception raised in
+      worker code, a worker that failed while being built), :class:`CollectorWorkerError` is raised.  The group is
+      rebuilt rather than the one worker because the weight-sync process group has a fixed membership.
+      Episodes in flight in the killed workers are lost (their steps already yielded stay in the writer's staging
+      area, unfinished).
+
+    Args:
+        env_factory: ``env_factory(seed=...)`` builds one worker's batched env (picklable: it runs in the actor).
+        policy: the driver's policy module; a copy goes to each actor and its weights are pushed from here.
+        num_workers: collector actors, ``CPUS_PER_WORKER`` Ray CPUs each.
+        frames_per_batch: transitions per yielded batch (all workers together when ``sync``, as in
+            ``MultiSyncCollector``; one worker's batch otherwise, as in ``MultiAsyncCollector``).
+        seed: worker ``w`` of generation ``g`` seeds its env with ``seed + 1000 (w + 1) + RESTART_SEED_STRIDE g``
+            (generation 0 matches the local multi-process collectors).
+        address: Ray cluster address (``"auto"``, ``"host:6379"``); ``None`` starts a local instance that
+            :meth:`shutdown` stops.  A process that already initialised Ray keeps its instance.
+        max_restarts: group rebuilds allowed after worker deaths; ``0`` stops the run at the first death.
+        name: prefix of the actors' names (``<name>/g<generation>/w<worker>``, see ``ray list actors``).
+    """
+
+    def __init__(
+        self,
+        env_factory: Callable[..., Any],
+        policy: torch.nn.Module,
+        *,
+        num_workers: int,
+        frames_per_batch: int,
+        seed: int = 0,
+        sync: bool = False,
+        address: str | None = None,
+        max_restarts: int = 3,
+        name: str = "navrl",
+    ) -> None:
+        if num_workers < 1:
+            raise ValueError("the Ray backend needs at least one collector worker (--workers >= 1)")
+        if sync and frames_per_batch % num_workers:
+            raise ValueError(f"a synchronous Ray collector splits --frames-per-batch {frames_per_batch} evenly over "
+                             f"{num_workers} workers: make it a multiple of --workers")
+        self.env_factory, self.policy = env_factory, policy
+        self.num_workers, self.frames_per_batch, self.seed, self.sync = num_workers, frames_per_batch, seed, sync
+        self.max_restarts, self.name = max_restarts, name
+        self.restarts = 0
+        self.failures: list[str] = []  # Ray's error for each worker death, in order
+        self.generation = 0
+        self._last_workers: list[int] | None = None
+        self._collector = None
+        self._actor_ids: list[str] = []
+        self._runtime = RayRuntime(address, num_cpus=num_workers * CPUS_PER_WORKER).start()
+        try:
+            self._check_resources()
+            self._collector = self._build()
+        except BaseException:
+            self.shutdown()
+            raise
+
+    # -- construction ----------------------------------------------------------------------------------------
+    def _check_resources(self) -> None:
+        """Fail fast where Ray would otherwise wait forever for CPUs to place the actors on."""
+        import ray
+
+        need, have = self.num_workers * CPUS_PER_WORKER, ray.cluster_resources().get("CPU", 0)
+        if have < need:
+            raise ValueError(f"--workers {self.num_workers} needs {need} Ray CPUs for its collector actors but the "
+                             f"cluster has {have:g}: lower --workers or join more nodes (ray start --address=...)")
+
+    def worker_seed(self, worker: int, generation: int) -> int:
+        return self.seed + 1000 * (worker + 1) + RESTART_SEED_STRIDE * generation
+
+    def actor_name(self, worker: int, generation: int | None = None) -> str:
+        return f"{self.name}/g{self.generation if generation is None else generation}/w{worker}"
+
+    def _build(self):
+        from torchrl.weight_update import RayWeightSyncScheme
+
+        g, n = self.generation, self.num_workers
+        collector = Collector(
+            [partial(self.env_factory, seed=self.worker_seed(w, g)) for w in range(n)],
+            self.policy,
+            backend="ray",
+            sync=self.sync,
+            frames_per_batch=self.frames_per_batch,
+            total_frames=ENDLESS,
+            device="cpu",  # the actors need no GPU; the weight sync (gloo) moves tensors to the CPU anyway
+            backend_options={
+                "collector_class": RayWorkerCollector,
+                "collector_kwargs": [{"postproc": WorkerTag(w, n, g), "auto_register_policy_transforms": False}
+                                     for w in range(n)],
+                # max_restarts=0: a Ray-restarted actor would come back outside the weight-sync group
+                "remote_configs": [{"num_cpus": CPUS_PER_WORKER, "name": self.actor_name(w, g), "max_restarts": 0}
+                                   for w in range(n)],
+                "weight_sync_schemes": {"policy": RayWeightSyncScheme()},
+            },
+        )
+        try:
+            # joins the weight-sync process group and pushes the current weights while every worker is idle
+            collector.update_policy_weights_()
+        except BaseException:
+            collector.shutdown()
+            raise
+        self._last_workers = None
+        # the actors' ids, kept here: TorchRL's collector may already have dropped its handles when an error is
+        # reported, and the report must still name the worker
+        self._actor_ids = [handle._actor_id.hex() for handle in collector.remote_collectors]
+        return collector
+
+    # -- the loop's interface --------------------------------------------------------------------------------
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        from ray.exceptions import RayActorError, RayTaskError
+
+        while True:
+            collector, generation = self._collector, self.generation
+            try:
+                for data in collector:
+                    self._last_workers = None if self.sync else [int(data.get(("collector", "worker")).view(-1)[0])]
+                    yield data
+                    if self.generation != generation:  # update_policy_weights_ rebuilt the group meanwhile
+                        break
+                else:
+                    return
+            except RayActorError as err:
+                if self.generation == generation:
+                    self._on_worker_death(err)
+            except RayTaskError as err:
+                self._fail(err, "raised an exception (a restart would raise it again)")
+
+    def update_policy_weights_(self) -> None:
+        """Push the driver's current policy weights (see the class docstring for which workers get them)."""
+        from ray.exceptions import RayActorError, RayTaskError
+
+        try:
+            self._collector.update_policy_weights_(worker_ids=self._last_workers)
+        except RayActorError as err:
+            self._on_worker_death(err)
+        except RayTaskError as err:
+            self._fail(err, "raised an exception while receiving weights")
+        except RuntimeError:  # a gloo send to a peer that just died ("Connection closed by peer")
+            death = self._find_dead_worker()
+            if death is None:
+                raise
+            self._on_worker_death(death)
+
+    def shutdown(self) -> None:
+        """Kill the collector actors; stop Ray if this group started it."""
+        try:
+            if self._collector is not None:
+                self._collector.shutdown()
+                self._collector = None
+        finally:
+            self._runtime.stop()
+
+    @property
+    def remote_collectors(self) -> list:
+        """The current generation's actor handles (TorchRL's ``RayCollector.remote_collectors``)."""
+        return self._collector.remote_collectors
+
+    def worker_policies(self) -> list[torch.nn.Module]:
+        """Each worker's behaviour policy as the worker holds it now (a copy fetched through Ray; for checks)."""
+        return self._collector.get_distant_attr("policy")
+
+    # -- faults ----------------------------------------------------------------------------------------------
+    def _worker_of(self, err: BaseException) -> str:
+        actor_id = getattr(err, "actor_id", None)
+        for w, known in enumerate(self._actor_ids):
+            if actor_id is not None and known == actor_id:
+                return f"worker {w} ({self.actor_name(w)})"
+        return "a worker"
+
+    def _find_dead_worker(self, timeout: float = 10.0) -> BaseException | None:
+        """Ray's error for a dead worker of the current group (None if all answer): its death cause, for the report.
+
+        Asks each actor for TorchRL's progress stats, which run in their own concurrency group and so answer even
+        while the actor is busy collecting."""
+        import ray
+        from ray.exceptions import GetTimeoutError, RayActorError
+
+        for handle in self._collector.remote_collectors:
+            try:
+                ray.get(handle.stats.options(concurrency_group="_torchrl_stats").remote(), timeout=timeout)
+            except RayActorError as err:
+                return err
+            except GetTimeoutError:
+                continue
+        return None
+
+    def _fail(self, err: BaseException, what: str) -> None:
+        raise CollectorWorkerError(f"Ray collector {self._worker_of(err)} {what}: {err}") from err
+
+    def _on_worker_death(self, err: BaseException) -> None:
+        who = self._worker_of(err)
+        self.failures.append(f"{who}: {err}")
+        if getattr(err, "actor_init_failed", False):
+            self._fail(err, "failed while being built (a restart would fail again)")
+        if self.restarts >= self.max_restarts:
+            self._fail(err, f"died after {self.restarts} restart(s) of {self.max_restarts} allowed")
+        log.warning("Ray collector %s died: %s\nrestarting the %d collector workers (restart %d of %d)",
+                    who, err, self.num_workers, self.restarts + 1, self.max_restarts)
+        self._collector.shutdown()
+        self._collector = None
+        self.restarts += 1
+        self.generation += 1
+        self._collector = self._build()
+
+
+# ---------------------------------------------------------------------------------------------------- sweeps
+class SweepError(RuntimeError):
+    """Some runs of a sweep failed; ``summaries`` holds the finished runs' (``None`` for failed ones)."""
+
+    def __init__(self, message: str, summaries: list[dict | None], failures: dict[str, str]):
+        super().__init__(message)
+        self.summaries, self.failures = summaries, failures
+
+
+def _train_task(cfg: SwimmerConfig) -> dict:
+    """One sweep run inside a Ray worker: train, and say where its files are."""
+    import ray
+
+    from navrl.train import train
+
+    torch.set_num_threads(cfg.threads)
+    cfg = dataclasses.replace(cfg, progress=False)  # many bars interleaved through Ray's log forwarding: noise
+    run_dir = Path(cfg.out_dir) / cfg.run_name
+    if run_dir.exists() and any(run_dir.iterdir()):
+        # only a retry of this very task gets here (run_on_ray refuses existing runs up front): Ray re-runs a task
+        # whose worker or node died, and the retry continues from the run's last checkpoint
+        cfg = dataclasses.replace(cfg, resume=True)
+    summary = train(cfg)
+    summary["ray"] = {"host": socket.gethostname(), "node_id": ray.get_runtime_context().get_node_id(),
+                      "pid": os.getpid(), "run_dir": str(run_dir.resolve())}
+    return summary
+
+
+def run_on_ray(
+    configs: Sequence[SwimmerConfig],
+    address: str | None = None,
+    *,
+    cpus_per_run: float | None = None,
+    num_cpus: int | None = None,
+    max_retries: int = 2,
+) -> list[dict]:
+    """Train every config, one :func:`navrl.train.train` per Ray task; return their summaries in config order.
+
+    Runs are independent (own seed, own ``<out_dir>/<name>``), so the sweep's wall time divides by the number of
+    runs the cluster holds at once: ``total CPUs // cpus_per_run``.  Each summary gains ``"ray"``: the host, node
+    and process that ran it and its run directory -- on a cluster ``out_dir`` must be on a filesystem every node
+    sees (or the files stay on the node that ran them).
+
+    Args:
+        configs: one :class:`~navrl.train.SwimmerConfig` per run, ``backend="local"`` (a run's collectors are its
+            own processes on its node; nested Ray collectors would compete with the sweep for CPUs).
+        address: Ray cluster address; ``None`` uses this process's Ray or starts a local instance for the sweep.
+        cpus_per_run: Ray CPUs reserved per run; default ``1 + cfg.workers`` (the learner and its collectors).
+        num_cpus: CPUs of a local instance started here (default: all of this machine's).
+        max_retries: Ray re-runs a task whose worker process or node died this many times; a retry resumes the run
+            from its last checkpoint.  Exceptions raised by ``train`` are not retried.
+
+    Raises:
+        ValueError: two configs write the same run directory, or a config asks for the Ray backend.
+        FileExistsError: a run directory already holds a run and its config does not set ``resume``.
+        SweepError: after every run ended, if some failed (the others' summaries are on the exception).
+    """
+    seen: dict[Path, int] = {}
+    for i, cfg in enumerate(configs):
+        run_dir = (Path(cfg.out_dir) / cfg.run_name).resolve()
+        if run_dir in seen:
+            raise ValueError(f"configs {seen[run_dir]} and {i} both write {run_dir}: give them distinct names")
+        seen[run_dir] = i
+        if cfg.backend != "local":
+            raise ValueError(f"config {i} ({cfg.run_name}) asks for backend={cfg.backend!r}; sweep runs use the "
+                             f"local backend inside their Ray task")
+        if run_dir.exists() and any(run_dir.iterdir()) and not cfg.resume:
+            raise FileExistsError(f"{run_dir} holds a run; set resume=True to continue it or give another name")
+    ray = require_ray()
+    with ray_runtime(address, num_cpus=num_cpus):
+        task = ray.remote(_train_task)
+        refs = [task.options(num_cpus=cpus_per_run if cpus_per_run is not None else 1 + cfg.workers,
+                             max_retries=max_retries, name=f"train:{cfg.run_name}").remote(cfg)
+                for cfg in configs]
+        summaries: list[dict | None] = [None] * len(refs)
+        failures: dict[str, str] = {}
+        index = {ref: i for i, ref in enumerate(refs)}
+        pending = list(refs)
+        while pending:  # wait for every run, so one failure does not hide the others' results
+            done, pending = ray.wait(pending, num_returns=1)
+            i = index[done[0]]
+            try:
+                summaries[i] = ray.get(done[0])
+            except Exception as err:  # noqa: BLE001 -- reported below, with the run it belongs to
+                failures[configs[i].run_name] = f"{type(err).__name__}: {err}"
+                log.error("sweep run %s failed: %s", configs[i].run_name, err)
+    if failures:
+        raise SweepError(f"{len(failures)} of {len(configs)} runs failed: " + "; ".join(
+            f"{name}: {msg.splitlines()[0]}" for name, msg in failures.items()), summaries, failures)
+    return summaries  # type: ignore[return-value]

@@ -1,0 +1,231 @@
+"""Stacked multi-run training equals separate runs: the whole loop (2 runs vs `train` twice, equal and unequal
+budgets, resuming a single run's checkpoint inside a stack) and its pieces (stacked Adam, the vmapped loss).
+
+Tolerance: none.  With `compile=False` on both sides every stacked computation is, element by element, the one a
+single run does (batched GEMM slices equal unbatched GEMMs on this CPU's MKL, reductions run over the same
+contiguous rows, Adam is the same fused kernel, each run draws from its own generators), so episode records,
+weights, Adam moments, ReF-ER memories and RNG states are compared with `torch.equal`.
+`test_stacked_core_is_bitwise_the_single_loss` checks that premise directly; if a different BLAS breaks it, the
+runs still agree to floating-point noise (see the slow compiled test, which compares with a tolerance).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from navrl.checkpoint import load_checkpoint
+from navrl.loss import VRACERLoss
+from navrl.multirun import StackedActorCritic, StackedAdam, check_stackable, stacked_vracer_core, train_many
+from navrl.networks import ActorCriticNet
+from navrl.train import SwimmerConfig, train
+
+TINY = dict(workers=0, envs_per_worker=16, frames_per_batch=128, warmup_frames=600, batch_size=64, memory_size=4096,
+            eval_every=60, eval_episodes=32, final_eval_episodes=64, checkpoint_every=40, compile=False,
+            progress=False)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def assert_same(a, b, where: str = "") -> None:
+    """Recursive exact equality of checkpoint contents (tensors with torch.equal, the rest with ==)."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), f"{where}: keys {sorted(set(a) ^ set(b))}"
+        for k in a:
+            assert_same(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and a.shape == b.shape, where
+        if a.is_floating_point():  # bit for bit, NaN placeholders (values not recorded) included
+            torch.testing.assert_close(a, b, rtol=0.0, atol=0.0, equal_nan=True, msg=lambda m: f"{where}: {m}")
+        else:
+            assert torch.equal(a, b), where
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
+
+
+def compare_runs(single_dir: Path, stacked_dir: Path, cfg: SwimmerConfig) -> None:
+    a = load_checkpoint(single_dir / cfg.run_name / "checkpoint.pt", kind="training")
+    b = load_checkpoint(stacked_dir / cfg.run_name / "checkpoint.pt", kind="training")
+    assert b["stacked"] and "stacked" not in a
+    for key in ("record", "policy", "trainer", "rng", "resumes"):
+        assert_same(a[key], b[key], f"{cfg.run_name}/{key}")
+    sa = json.loads((single_dir / cfg.run_name / "summary.json").read_text())
+    sb = json.loads((stacked_dir / cfg.run_name / "summary.json").read_text())
+    for key in ("episodes", "frames", "gradient_steps", "evaluation"):
+        assert sa[key] == sb[key], key
+
+
+def run_both(tmp_path: Path, configs: list[SwimmerConfig]) -> tuple[Path, Path, list[dict]]:
+    single, stacked = tmp_path / "single", tmp_path / "stacked"
+    for cfg in configs:
+        train(dataclasses.replace(cfg, out_dir=str(single)))
+    summaries = train_many([dataclasses.replace(cfg, out_dir=str(stacked)) for cfg in configs])
+    return single, stacked, summaries
+
+
+def test_two_stacked_runs_equal_two_separate_runs(tmp_path):
+    """The acceptance test: a 2-run batch equals 2 separate short `train(cfg)` runs (workers = 0), exactly."""
+    configs = [SwimmerConfig(sensors="velocity", seed=s, episodes=120, **TINY) for s in (0, 1)]
+    single, stacked, summaries = run_both(tmp_path, configs)
+    for cfg, summary in zip(configs, summaries, strict=True):
+        compare_runs(single, stacked, cfg)
+        assert summary["episodes"] >= 120 and summary["gradient_steps"] > 1000 and summary["stacked_runs"] == 2
+    # the seeds really are different runs, and the periodic evaluations and checkpoints happened in both
+    a, b = (load_checkpoint(stacked / c.run_name / "checkpoint.pt")["policy"]["net"]["head.weight"] for c in configs)
+    assert not torch.equal(a, b)
+    for cfg in configs:
+        run = stacked / cfg.run_name
+        assert (run / "policy.pt").exists() and (run / "trajectories.png").exists()
+        assert any((stacked / "tensorboard" / cfg.run_name).iterdir())
+
+
+def test_runs_with_different_budgets_freeze_at_their_own(tmp_path):
+    """A run that reaches its budget freezes (no more episodes or steps) while the other goes on; both still
+    equal their separate runs."""
+    configs = [SwimmerConfig(sensors="flow_blind", seed=s, episodes=n, **TINY) for s, n in ((2, 40), (3, 140))]
+    single, stacked, summaries = run_both(tmp_path, configs)
+    for cfg in configs:
+        compare_runs(single, stacked, cfg)
+    short, long = summaries
+    assert 40 <= short["episodes"] < 140 <= long["episodes"]
+    assert short["gradient_steps"] < long["gradient_steps"] / 2
+
+
+def test_a_single_runs_checkpoint_resumes_inside_a_stack(tmp_path):
+    """Checkpoints are per run and in `train`'s format: runs started alone continue stacked exactly as they
+    would continue alone (and, by the tests above, stacked checkpoints are the single runs' checkpoints).  The
+    two runs have different sensor sets of one observation size (vorticity, velocity), which share a stack."""
+    first = [SwimmerConfig(sensors=name, seed=s, episodes=50, **TINY)
+             for name, s in (("vorticity", 4), ("velocity", 5))]
+    for cfg in first:
+        train(dataclasses.replace(cfg, out_dir=str(tmp_path / "alone")))
+    shutil.copytree(tmp_path / "alone", tmp_path / "stacked")
+    more = [dataclasses.replace(c, episodes=110, resume=True) for c in first]
+    for cfg in more:
+        train(dataclasses.replace(cfg, out_dir=str(tmp_path / "alone")))
+    summaries = train_many([dataclasses.replace(c, out_dir=str(tmp_path / "stacked")) for c in more])
+    for cfg, summary in zip(more, summaries, strict=True):
+        compare_runs(tmp_path / "alone", tmp_path / "stacked", cfg)
+        assert summary["resumes"] == 1 and summary["episodes"] >= 110
+
+
+def test_stacked_adam_equals_independent_adams():
+    """K Adams in one fused call: runs that skip a step stay untouched, each run has its own step count and lr."""
+    torch.manual_seed(0)
+    K = 3
+    shapes = [(5, 4), (5,), (2, 5)]
+    stacked = [torch.randn(K, *s, requires_grad=True) for s in shapes]
+    singles = [[p.detach()[k].clone().requires_grad_(True) for p in stacked] for k in range(K)]
+    adams = [torch.optim.Adam(ps, lr=1e-3, fused=True) for ps in singles]
+    opt = StackedAdam(stacked, lr=1e-3)
+    schedule = [([0, 1, 2], [1e-3] * 3), ([0, 2], [9e-4, 8e-4]), ([1], [7e-4]), ([0, 1, 2], [6e-4, 5e-4, 4e-4]),
+                ([2], [3e-4])]
+    for runs, lrs in schedule:
+        grads = [torch.randn(K, *s) for s in shapes]
+        opt.zero_grad()
+        (sum((p * g).sum() for p, g in zip(stacked, grads, strict=True))).backward()
+        opt.step(runs, lrs)
+        for k, lr in zip(runs, lrs, strict=True):
+            adams[k].param_groups[0]["lr"] = lr
+            adams[k].zero_grad()
+            for p, g in zip(singles[k], grads, strict=True):
+                p.grad = g[k].clone()
+            adams[k].step()
+    for k in range(K):
+        for p, q in zip(stacked, singles[k], strict=True):
+            assert torch.equal(p.detach()[k], q.detach())
+        assert_same(opt.run_state_dict(k), adams[k].state_dict(), f"adam {k}")
+    steps = [int(s) for s in opt.steps[:, 0]]
+    assert steps == [3, 3, 4]  # the steps each run took in the schedule above
+    # a run's state round-trips through torch.optim.Adam's format
+    other = StackedAdam([torch.zeros_like(p) for p in stacked], lr=1e-3)
+    other.load_run_state_dict(1, adams[1].state_dict())
+    assert_same(other.run_state_dict(1), adams[1].state_dict(), "loaded")
+    # the foreach implementation (a benchmark variant) agrees to rounding
+    init = [torch.randn(K, *s) for s in shapes]
+    a, b = ([p.clone().requires_grad_(True) for p in init] for _ in range(2))
+    fused, foreach = StackedAdam(a, lr=1e-3), StackedAdam(b, lr=1e-3, fused=False)
+    for _ in range(3):
+        grads = [torch.randn(K, *s) for s in shapes]
+        for optimizer, params in ((fused, a), (foreach, b)):
+            for p, g in zip(params, grads, strict=True):
+                p.grad = g.clone()
+            optimizer.step([0, 1, 2], [1e-3] * 3)
+    for p, q, p0 in zip(a, b, init, strict=True):
+        assert not torch.equal(p.detach(), p0)  # it moved
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-7)
+
+
+def test_stacked_core_is_bitwise_the_single_loss():
+    """The premise of the exact comparisons: the vmapped network + V-RACER surrogate over [K, B] gives, slice by
+    slice, the losses and gradients `VRACERLoss` gives one run at a time."""
+    torch.manual_seed(1)
+    K, B, d = 3, 64, 4
+    nets = [ActorCriticNet(d, 1) for _ in range(K)]
+    for net in nets:
+        net.normalizer.update_(torch.randn(d), torch.rand(d) + 0.5)
+    stack = StackedActorCritic(nets)
+    obs, action = torch.randn(K, B, d), torch.randn(K, B, 1)
+    loc, scale, target = 0.1 * torch.randn(K, B, 1), torch.rand(K, B, 1) + 0.2, torch.randn(K, B)
+    beta, c_max = torch.rand(K, 1), 1 + 4 * torch.rand(K, 1)
+    out = stacked_vracer_core(stack._batched, stack.params, stack.buffers, obs, action, loc, scale, target, beta,
+                              c_max, "behavior_current")
+    (out[0] + out[1] + out[2]).sum().backward()
+    for k, net in enumerate(nets):
+        td = {"observation": obs[k], "action": action[k], "loc": loc[k], "scale": scale[k],
+              "retrace_target": target[k], "refer_beta": beta[k].expand(B), "refer_c_max": c_max[k].expand(B)}
+        res = VRACERLoss(net)(TensorDict(td, [B]))
+        total = res["loss_policy"] + res["loss_value"] + res["loss_kl"]
+        total.backward()
+        assert torch.equal(res["loss_policy"], out[0][k]) and torch.equal(res["loss_value"], out[1][k])
+        for name, p in net.named_parameters():
+            assert torch.equal(p.grad, stack.params[name].grad[k]), name
+
+
+def test_check_stackable_says_what_differs(tmp_path):
+    base = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), **TINY)
+    check_stackable([base, dataclasses.replace(base, seed=1, episodes=7)])
+    with pytest.raises(ValueError, match="lr"):
+        check_stackable([base, dataclasses.replace(base, seed=1, lr=3e-4)])
+    check_stackable([base, dataclasses.replace(base, seed=1, sensors="vorticity")])  # both 4 observed values
+    with pytest.raises(ValueError, match="observation size"):
+        check_stackable([base, dataclasses.replace(base, seed=1, sensors="flow_blind")])
+    with pytest.raises(ValueError, match="workers=0"):
+        check_stackable([dataclasses.replace(base, workers=1)])
+    with pytest.raises(ValueError, match="same directory"):
+        check_stackable([base, dataclasses.replace(base, episodes=7)])
+    with pytest.raises(ValueError, match="one architecture"):
+        StackedActorCritic([ActorCriticNet(4, 1), ActorCriticNet(4, 1, hidden=(64, 64))])
+
+
+@pytest.mark.slow
+def test_compiled_stacked_runs_match_compiled_separate_runs(tmp_path):
+    """With the default `compile=True` the stacked and single kernels are compiled differently (fused, reordered
+    float ops), so the runs agree to floating-point noise, not bit for bit: same episodes and steps, returns and
+    weights within the tolerance measured on this budget (max |Δ| of the weights ~1e-6 after ~2.5k steps)."""
+    configs = [SwimmerConfig(sensors="velocity", seed=s, episodes=120, **{**TINY, "compile": True}) for s in (0, 1)]
+    single, stacked, _ = run_both(tmp_path, configs)
+    for cfg in configs:
+        a = load_checkpoint(single / cfg.run_name / "checkpoint.pt")
+        b = load_checkpoint(stacked / cfg.run_name / "checkpoint.pt")
+        assert a["record"]["returns"].shape == b["record"]["returns"].shape
+        torch.testing.assert_close(a["record"]["returns"], b["record"]["returns"], rtol=1e-3, atol=1e-2)
+        assert torch.equal(a["record"]["success"], b["record"]["success"])
+        for name, w in a["policy"]["net"].items():
+            torch.testing.assert_close(w, b["policy"]["net"][name], rtol=1e-3, atol=1e-4)

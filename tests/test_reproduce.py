@@ -1,0 +1,114 @@
+"""`recipes/reproduce.py` end to end on a minimal budget (every figure, JSON, CSV, TensorBoard), and its pieces:
+the wake convection-speed measurement on a flow with a known answer, option parsing, refusing to overwrite."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from envs import FlowField
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+import reproduce  # noqa: E402
+
+sys.path.pop(0)
+
+TINY = ["--seeds", "2", "--episodes", "40", "--eval-episodes", "60", "--naive-episodes", "200", "--no-progress",
+        "--set", "warmup_frames=600", "batch_size=64", "memory_size=4096", "envs_per_worker=16",
+        "frames_per_batch=128", "eval_every=20", "eval_episodes=32", "final_eval_episodes=32", "compile=false"]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def assert_real_figure(path: Path) -> None:
+    """A PNG of a sensible size with content (not blank: many non-white pixels and varied colours)."""
+    image = np.asarray(Image.open(path).convert("RGB")).astype(float)
+    h, w, _ = image.shape
+    assert w >= 500 and h >= 350, (path, image.shape)
+    not_white = (image < 245).any(-1).mean()
+    assert not_white > 0.05 and image.std() > 20, (path, not_white, image.std())
+
+
+def test_minimal_study_writes_every_output(tmp_path):
+    out = tmp_path / "results"
+    summary = reproduce.main(["--out", str(out), *TINY])
+    assert set(summary["swimmers"]) == {"naive", "flow_blind", "vorticity", "velocity"}
+    assert len(summary["runs"]) == 6 and {r["seed"] for r in summary["runs"]} == {0, 1}
+    # machine-readable summary: JSON (strict: no NaN) and both CSV tables
+    data = json.loads((out / "summary.json").read_text())
+    assert data["study"]["evaluation_seed"] == reproduce.EVAL_SEED and data["naive"]["episodes"] == 200
+    for row in data["runs"]:
+        assert row["evaluation_episodes"] == 60 and row["training_episodes"] >= 40 and row["gradient_steps"] > 0
+        assert 0.0 <= row["success_rate"] <= 1.0 and math.isclose(sum(row["outcomes"].values()), 1.0, rel_tol=1e-5)
+    for name, row in data["swimmers"].items():
+        mean = np.mean([r["success_rate"] for r in data["runs"] if r["swimmer"] == name]) if name != "naive" else \
+            data["naive"]["success_rate"]
+        assert math.isclose(row["success_mean"], mean, rel_tol=1e-9, abs_tol=1e-12)
+        assert (row["success_std"] is None) == (name == "naive")
+    assert 0.7 < data["wake_convection_speed"]["speed"] < 1.0
+    with open(out / "swimmers.csv") as fh:
+        rows = {r["swimmer"]: r for r in csv.DictReader(fh)}
+    assert float(rows["vorticity"]["letter_percent"]) == 47.2 and float(rows["naive"]["letter_percent"]) == 1.2
+    with open(out / "runs.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == 6
+    # every figure, as PNG and in TensorBoard
+    for name in reproduce.FIGURES:
+        assert_real_figure(out / "figures" / f"{name}.png")
+        assert data["figures"][name] == f"figures/{name}.png"
+    acc = EventAccumulator(str(out / "runs" / "tensorboard" / "study"), size_guidance={"images": 0})
+    acc.Reload()
+    assert set(acc.Tags()["images"]) == {f"study/{name}" for name in reproduce.FIGURES}
+    assert "study/success_velocity" in acc.Tags()["scalars"]
+    assert (out / "runs" / ".gitignore").read_text().strip().endswith("*")  # checkpoints stay out of git
+    # a second study in the same folder must be asked for explicitly
+    with pytest.raises(SystemExit, match="--resume"):
+        reproduce.main(["--out", str(out), *TINY])
+
+
+def test_convection_speed_of_a_travelling_street():
+    """A synthetic street travelling at 0.85 U∞ (wavelength 0.85 T) is measured at 0.85 by both methods."""
+    period, speed = 4.47, 0.85
+    k = 2 * math.pi / (speed * period)
+
+    def street(x, y, t):
+        envelope = torch.exp(-((y.abs() - 0.6) ** 2) / 0.3) * torch.clamp(x / 3.0, 0.0, 1.0)
+        omega = envelope * torch.sin(2 * math.pi * t / period - k * x) * torch.sign(y + 1e-9)
+        return {"u": 1.0 - 0.3 * envelope, "v": envelope * torch.cos(2 * math.pi * t / period - k * x), "omega": omega}
+
+    flow = FlowField.from_function(street, (-2.5, 14.5), (-6.5, 6.5), (209, 273), period, 48)
+    measured = reproduce.convection_speed(flow)
+    assert measured["phase_velocity"] == pytest.approx(speed, rel=0.01)
+    assert measured["correlation"] == pytest.approx(speed, rel=0.03)
+
+
+def test_options():
+    args = reproduce.parse_args(["--quick"])
+    assert args.seeds == 2 and args.overrides["warmup_frames"] == reproduce.QUICK["set"]["warmup_frames"]
+    args = reproduce.parse_args(["--seeds", "3", "--set", "lr=3e-4", "compile=false", "hidden=64,64"])
+    assert args.seeds == 3 and args.episodes == reproduce.SwimmerConfig().episodes
+    assert args.overrides == {"lr": 3e-4, "compile": False, "hidden": (64, 64)}
+    configs = reproduce.study_configs(args)
+    assert [c.seed for c in configs["velocity"]] == [0, 1, 2] and all(c.workers == 0 for c in configs["vorticity"])
+    with pytest.raises(SystemExit):
+        reproduce.parse_args(["--set", "no_such_field=1"])
+    assert reproduce.parse_args(["--paper"]).overrides == reproduce.PAPER
+    assert reproduce.parse_args(["--paper", "--set", "lr=2e-4"]).overrides["lr"] == 2e-4
+    assert args.stack == "size" and reproduce.parse_args(["--stack", "swimmer"]).stack == "swimmer"
+    assert reproduce.stack_groups(list(reproduce.SWIMMERS)) == [["flow_blind"], ["vorticity", "velocity"]]
+    assert reproduce.stack_groups(["velocity", "flow_blind"], "swimmer") == [["velocity"], ["flow_blind"]]
