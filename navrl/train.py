@@ -247,7 +247,7 @@ def train(cfg: SwimmerConfig) -> dict:
 
     # 7. the loop
     t0, frames0, steps0 = time.perf_counter(), trainer.frames, trainer.steps_done
-    last_log = t0
+    last_log = -math.inf  # the first batch with a gradient step logs at once, then every 5 s
     next_eval = (start_episodes // cfg.eval_every + 1) * cfg.eval_every
     next_ckpt = (start_episodes // cfg.checkpoint_every + 1) * cfg.checkpoint_every
     bar = tqdm(total=cfg.episodes, initial=start_episodes, unit="ep", disable=not cfg.progress, desc=cfg.run_name)
@@ -300,7 +300,23 @@ def train(cfg: SwimmerConfig) -> dict:
     logger.log_scalar("final/success_rate", res.success_rate, step=record.count)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     logger.experiment.flush()
+    if cfg.progress:
+        print(summary_text(summary, run_dir))
     return summary
+
+
+def summary_text(summary: dict, run_dir: Path) -> str:
+    """The few lines a person reads when a run ends: the evaluation, the failures, and what the run cost."""
+    ev = summary["evaluation"]
+    outcomes = ", ".join(f"{k} {v:.1%}" for k, v in ev["outcomes"].items() if k != "success")
+    tt = ev["trip_time_success"]
+    trip = f"T_f median {tt['median']:.1f}, mean {tt['mean']:.1f} D/U∞" if ev["success_rate"] > 0 else "no successes"
+    return (f"\n{summary['run']}: {summary['episodes']} episodes, {summary['frames']:,} transitions, "
+            f"{summary['gradient_steps']:,} gradient steps in {summary['wall_seconds_this_session'] / 60:.1f} min "
+            f"({summary['frames_per_second']:.0f} transitions/s, {summary['gradient_steps_per_second']:.0f} steps/s)\n"
+            f"deterministic evaluation, {ev['episodes']} episodes: success {ev['success_rate']:.1%} ({trip}); "
+            f"{outcomes}\n"
+            f"wrote {run_dir}/ (checkpoint.pt, policy.pt, summary.json, training_curve.png, trajectories.png)")
 
 
 def log_periodic_evaluation(logger, env: CylinderNavigationEnv, policy, sensors: str, episodes: int,

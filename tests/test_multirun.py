@@ -31,12 +31,7 @@ TINY = dict(workers=0, envs_per_worker=16, frames_per_batch=128, warmup_frames=6
             progress=False)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def assert_same(a, b, where: str = "") -> None:

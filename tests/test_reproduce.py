@@ -28,12 +28,7 @@ TINY = ["--seeds", "2", "--episodes", "40", "--eval-episodes", "60", "--naive-ep
         "frames_per_batch=128", "eval_every=20", "eval_episodes=32", "final_eval_episodes=32", "compile=false"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def assert_real_figure(path: Path) -> None:

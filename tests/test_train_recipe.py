@@ -15,7 +15,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from navrl.checkpoint import load_checkpoint
-from navrl.train import SwimmerConfig, parse_args, train
+from navrl.train import SwimmerConfig, parse_args, summary_text, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(episodes=120, workers=0, envs_per_worker=16, frames_per_batch=128, warmup_frames=600, batch_size=64,
@@ -48,6 +48,8 @@ def test_tiny_run_writes_logs_checkpoint_policy_and_summary(tmp_path):
     ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
     assert ckpt["kind"] == "training" and ckpt["record"]["returns"].numel() == summary["episodes"]
     assert (run / "training_curve.png").exists() and (run / "trajectories.png").exists()
+    text = summary_text(summary, run)  # what a run prints at its end
+    assert f"{summary['episodes']} episodes" in text and "deterministic evaluation, 64 episodes: success" in text
     # the exported policy evaluates without the training stack, through the CLI
     out = tmp_path / "eval.json"
     res = subprocess.run([sys.executable, str(ROOT / "recipes/evaluate.py"), str(run / "policy.pt"), "--episodes",

@@ -26,6 +26,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .geometry import Disk, Grid, Obstacle, obstacle_mask, point_blocked
+from .interpolation import grid_cell
 from .velocity import as_velocity
 
 BIG_STEPS = 1.0e4
@@ -91,13 +92,8 @@ def _flow(velocity, x, y, t):
 
 def _bilinear(w: torch.Tensor, grid: Grid, blocked: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Bilinear W at points, leaving out blocked corners (inside the cylinder) and renormalising."""
-    ny, nx = grid.shape
-    fx = ((x - grid.x_min) / grid.dx).clamp(0.0, nx - 1.0)
-    fy = ((y - grid.y_min) / grid.dy).clamp(0.0, ny - 1.0)
-    ix = fx.floor().clamp(max=nx - 2)
-    iy = fy.floor().clamp(max=ny - 2)
-    wx, wy = fx - ix, fy - iy
-    base = iy.long() * nx + ix.long()
+    nx = grid.shape[1]
+    base, wx, wy = grid_cell(grid, x, y)
     flat, bflat = w.reshape(-1), blocked.reshape(-1)
     acc = torch.zeros_like(x)
     tot = torch.zeros_like(x)

@@ -54,6 +54,17 @@ class TimeAxis:
         return k0.long(), k0.long() + 1, f - k0
 
 
+def grid_cell(grid: Grid, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Flat index of the lower-left node of each point's cell and the fractional offsets (wx, wy) in it; points
+    outside the grid are clamped to its edge cells."""
+    ny, nx = grid.shape
+    fx = ((x - grid.x_min) / grid.dx).clamp(0.0, nx - 1.0)
+    fy = ((y - grid.y_min) / grid.dy).clamp(0.0, ny - 1.0)
+    ix = fx.floor().clamp(max=nx - 2)
+    iy = fy.floor().clamp(max=ny - 2)
+    return iy.long() * nx + ix.long(), fx - ix, fy - iy
+
+
 def corner_weights(
     grid: Grid, axis: TimeAxis, x: torch.Tensor, y: torch.Tensor, t: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -62,13 +73,8 @@ def corner_weights(
     Points outside the grid take the edge values (the callers decide separately whether a point is allowed).
     """
     ny, nx = grid.shape
-    fx = ((x - grid.x_min) / grid.dx).clamp(0.0, nx - 1.0)
-    fy = ((y - grid.y_min) / grid.dy).clamp(0.0, ny - 1.0)
-    ix = fx.floor().clamp(max=nx - 2)
-    iy = fy.floor().clamp(max=ny - 2)
-    wx, wy = fx - ix, fy - iy
+    base, wx, wy = grid_cell(grid, x, y)
     k0, k1, wt = axis.bracket(t)
-    base = iy.long() * nx + ix.long()
     plane = ny * nx
     offs = torch.tensor([0, 1, nx, nx + 1], device=x.device)
     sp = base.unsqueeze(-1) + offs  # (*S, 4)
