@@ -114,6 +114,7 @@ class _Run:
     run_dir: Path
     rng: RunRNG
     resumes: int = 0
+    diagnostics_logged: bool = False  # the first step's diagnostics are logged at once, as in `train`
     buffer: ReFERReplayBuffer | None = None
     policy: object = None
     collector: object = None
@@ -255,8 +256,9 @@ class MultiRunTrainer:
         for r in self.live:
             r.collector.update_policy_weights_()
             r.record.log(r.logger, since=r.logged_until)
-            if log_diagnostics and r.last is not None:
+            if r.last is not None and (log_diagnostics or not r.diagnostics_logged):
                 _log_diagnostics(r, self.learner, elapsed, self.model_steps)
+                r.diagnostics_logged = True
             if r.record.count >= r.next_eval:
                 log_periodic_evaluation(r.logger, r.eval_env, r.policy, r.cfg.sensors, r.cfg.eval_episodes,
                                         self.task, r.record.count)
