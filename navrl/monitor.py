@@ -65,6 +65,10 @@ class EpisodeRecord:
             self.count += k
         return k
 
+    def column(self, name: str) -> torch.Tensor:
+        """Every recorded episode's `name` (returns, success, failure or trip_time) as one tensor."""
+        return self._cat(name)
+
     def _cat(self, name: str) -> torch.Tensor:
         parts = getattr(self, name)
         if len(parts) > 1:

@@ -284,12 +284,7 @@ def train(cfg: SwimmerConfig) -> dict:
     export_policy(run_dir / "policy.pt", ac.net, cfg.net_kwargs(), cfg.sensors, task)
 
     # 8. final deterministic evaluation and figures
-    final_env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device)
-    res = evaluate(final_env, ac.policy, cfg.final_eval_episodes, seed=EVAL_SEED)
-    returns = record._cat("returns")
-    fig = plot_training_curve(returns, record.moving_average(returns), title=f"{cfg.sensors} swimmer, seed {cfg.seed}")
-    fig.savefig(run_dir / "training_curve.png", dpi=110)
-    plot_evaluation(res, final_env.flow, task).savefig(run_dir / "trajectories.png", dpi=110)
+    res = final_evaluation(cfg, run_dir, ac.policy, record, logger, task)
     summary = {
         "run": cfg.run_name, "sensors": cfg.sensors, "seed": cfg.seed, "episodes": record.count,
         "frames": trainer.frames, "gradient_steps": trainer.steps_done, "wall_seconds_this_session": wall,
@@ -297,12 +292,29 @@ def train(cfg: SwimmerConfig) -> dict:
         (trainer.steps_done - steps0) / wall, "resumes": resumes, "backend": cfg.backend,
         "collector_restarts": getattr(collector, "restarts", 0), "evaluation": res.summary(),
     }
-    logger.log_scalar("final/success_rate", res.success_rate, step=record.count)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     logger.experiment.flush()
     if cfg.progress:
         print(summary_text(summary, run_dir))
     return summary
+
+
+def final_evaluation(cfg: SwimmerConfig, run_dir: Path, policy, record: EpisodeRecord, logger,
+                     task: NavigationConfig):
+    """What every run ends with (single and stacked, `navrl.multirun`): the deterministic evaluation on the
+    common evaluation episodes, `training_curve.png`, `trajectories.png` and the `final/success_rate` scalar."""
+    import matplotlib.pyplot as plt
+
+    env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device)
+    res = evaluate(env, policy, cfg.final_eval_episodes, seed=EVAL_SEED)
+    returns = record.column("returns")
+    for fig, name in ((plot_training_curve(returns, record.moving_average(returns),
+                                           title=f"{cfg.sensors} swimmer, seed {cfg.seed}"), "training_curve.png"),
+                      (plot_evaluation(res, env.flow, task), "trajectories.png")):
+        fig.savefig(run_dir / name, dpi=110)
+        plt.close(fig)
+    logger.log_scalar("final/success_rate", res.success_rate, step=record.count)
+    return res
 
 
 def summary_text(summary: dict, run_dir: Path) -> str:

@@ -68,6 +68,16 @@ def _trajectories(batches):
     return {tid: torch.stack(steps) for tid, steps in out.items()}
 
 
+def _collect_and_check(buffer: ReFERReplayBuffer, collector) -> dict:
+    """Run the collector to its end into the buffer, then check the stored episodes against the raw batches."""
+    batches = []
+    for data in collector:
+        batches.append(data.clone())
+        buffer.extend(data)
+    collector.shutdown()
+    return _check_assembly(buffer, batches)
+
+
 def _check_assembly(buffer, batches):
     trajs = _trajectories(batches)
     complete = {tid: tr for tid, tr in trajs.items() if bool(tr["next", "done"][-1])}
@@ -102,12 +112,7 @@ def test_single_collector_pendulum_episodes_longer_than_batch():
     buffer = ReFERReplayBuffer(10_000, max_episode_steps=200, value_network=ac.value)
     collector = Collector(env, ac.policy, frames_per_batch=64, total_frames=64 * 14,
                           auto_register_policy_transforms=False)
-    batches = []
-    for data in collector:
-        batches.append(data.clone())
-        buffer.extend(data)
-    collector.shutdown()
-    complete = _check_assembly(buffer, batches)
+    complete = _collect_and_check(buffer, collector)
     assert len(complete) == 4 and all(tr.shape[0] == 200 for tr in complete.values())
     assert all(buffer.storage.episode_info(e)["truncated"] for e in range(4))
     # V(s_T) of truncated episodes comes from the value network on the kept final state
@@ -159,12 +164,7 @@ def test_multiprocess_collectors(collector_cls):
     buffer = ReFERReplayBuffer(10_000, max_episode_steps=200, value_network=ac.value)
     collector = collector_cls([make, make], ac.policy, frames_per_batch=100, total_frames=1000,
                               weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
-    batches = []
-    for data in collector:
-        batches.append(data.clone())
-        buffer.extend(data)
-    collector.shutdown()
-    complete = _check_assembly(buffer, batches)
+    complete = _collect_and_check(buffer, collector)
     assert len(complete) >= 2
 
 

@@ -33,14 +33,12 @@ from tqdm import tqdm
 from envs.navigation import CylinderNavigationEnv, NavigationConfig
 from envs.navigation.sensors import resolve_sensors
 from navrl.checkpoint import load_checkpoint, save_checkpoint
-from navrl.evaluation import evaluate
 from navrl.export import export_policy, policy_payload
-from navrl.figures import plot_evaluation, plot_training_curve
 from navrl.loss import VRACERLoss
 from navrl.monitor import EpisodeRecord, ResumableTensorboardLogger
 from navrl.networks import actor_critic_modules, make_actor_critic
 from navrl.replay import ReFERReplayBuffer
-from navrl.train import EVAL_SEED, SwimmerConfig, finished_episodes, log_periodic_evaluation, make_collector
+from navrl.train import SwimmerConfig, final_evaluation, finished_episodes, log_periodic_evaluation, make_collector
 from navrl.training import gradient_steps_owed
 
 from .arena import ArenaEpisodeStorage, MemoryArena
@@ -376,18 +374,7 @@ def _finish(r: _Run, stack: StackedActorCritic, learner: StackedVRACER, task: Na
     _save_run(r, stack, learner, task)
     export_policy(r.run_dir / "policy.pt", stack.net(r.index, **cfg.net_kwargs()), cfg.net_kwargs(), cfg.sensors,
                   task)
-    final_env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device)
-    res = evaluate(final_env, r.policy, cfg.final_eval_episodes, seed=EVAL_SEED)
-    returns = r.record._cat("returns")
-    import matplotlib.pyplot as plt
-
-    fig = plot_training_curve(returns, r.record.moving_average(returns),
-                              title=f"{cfg.sensors} swimmer, seed {cfg.seed}")
-    fig.savefig(r.run_dir / "training_curve.png", dpi=110)
-    plt.close(fig)
-    fig = plot_evaluation(res, final_env.flow, task)
-    fig.savefig(r.run_dir / "trajectories.png", dpi=110)
-    plt.close(fig)
+    res = final_evaluation(cfg, r.run_dir, r.policy, r.record, r.logger, task)
     r.summary = {
         "run": cfg.run_name, "sensors": cfg.sensors, "seed": cfg.seed, "episodes": r.record.count,
         "frames": r.frames, "gradient_steps": r.steps_done, "wall_seconds_this_session": wall,
@@ -397,7 +384,6 @@ def _finish(r: _Run, stack: StackedActorCritic, learner: StackedVRACER, task: Na
     }
     if timing is not None:
         r.summary["stacked_phase_seconds"] = dict(timing)
-    r.logger.log_scalar("final/success_rate", res.success_rate, step=r.record.count)
     (r.run_dir / "summary.json").write_text(json.dumps(r.summary, indent=2))
     r.logger.experiment.flush()
 
