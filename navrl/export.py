@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .networks import ActorCriticNet, make_actor_critic
@@ -25,6 +25,7 @@ def policy_payload(net: ActorCriticNet, net_kwargs: dict, sensors: str, config: 
         "net_kwargs": {"obs_dim": net.obs_dim, "action_dim": net.action_dim, **net_kwargs},
         "sensors": sensors,
         "task": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()},
+        "task_name": task_name(config),  # "letter", "published" or "custom": which task the policy learned
     }
 
 
@@ -36,6 +37,7 @@ def export_policy(path: str | Path, net: ActorCriticNet, net_kwargs: dict, senso
 
 
 def task_config(payload: dict) -> NavigationConfig:
+    """The task numbers a policy file was trained on."""
     task = {k: (tuple(v) if isinstance(v, list) else v) for k, v in payload["task"].items()}
     return NavigationConfig(**task)
 

@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import RewardSum, TransformedEnv
 from tqdm import tqdm
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import TASKS, CylinderNavigationEnv, NavigationConfig, task_preset, task_record
 
 from .checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from .evaluation import evaluate
@@ -48,6 +48,9 @@ class SwimmerConfig:
 
     # what is trained
     sensors: str = field(default="velocity", metadata={"help": "sensor set (see README, sensor table)"})
+    task: str = field(default="letter", metadata={"help": "task preset: letter (success within D/12) or published "
+                                                          "(the Nature Communications version: D/6)",
+                                                  "choices": tuple(TASKS)})
     episodes: int = field(default=20_000, metadata={"help": "training episodes"})
     seed: int = field(default=0, metadata={"help": "seed of the network, the memory's sampling and the envs"})
     # collection
@@ -135,9 +138,9 @@ def parse_args(defaults: SwimmerConfig, argv: list[str] | None = None, descripti
 
 
 # ---------------------------------------------------------------------------------------------------- factories
-def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu") -> TransformedEnv:
-    """The training env: a swimmer batch plus TorchRL's RewardSum for the per-episode return."""
-    env = CylinderNavigationEnv(num_swimmers, sensors=sensors, device=device, seed=seed)
+def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu", task: str = "letter") -> TransformedEnv:
+    """The training env: a swimmer batch of the named task plus TorchRL's RewardSum for the per-episode return."""
+    env = CylinderNavigationEnv(num_swimmers, sensors=sensors, device=device, seed=seed, task=task)
     return TransformedEnv(env, RewardSum())
 
 
@@ -162,14 +165,15 @@ def make_collector(cfg: SwimmerConfig, policy, seed: int):
     if cfg.backend == "ray":
         from .distributed import RayCollectorGroup
 
-        return RayCollectorGroup(partial(make_env, cfg.sensors, cfg.envs_per_worker), policy,
+        return RayCollectorGroup(partial(make_env, cfg.sensors, cfg.envs_per_worker, task=cfg.task), policy,
                                  num_workers=cfg.workers, frames_per_batch=cfg.frames_per_batch, seed=seed,
                                  sync=cfg.sync_collector, address=cfg.ray_address or None,
                                  max_restarts=cfg.ray_max_restarts, name=f"navrl/{cfg.run_name}")
     kwargs = dict(frames_per_batch=cfg.frames_per_batch, total_frames=-1, auto_register_policy_transforms=False)
     if cfg.workers == 0:
-        return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed), policy, **kwargs)
-    env_fns = [partial(make_env, cfg.sensors, cfg.envs_per_worker, seed + 1000 * (w + 1)) for w in range(cfg.workers)]
+        return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed, task=cfg.task), policy, **kwargs)
+    env_fns = [partial(make_env, cfg.sensors, cfg.envs_per_worker, seed + 1000 * (w + 1), task=cfg.task)
+               for w in range(cfg.workers)]
     cls = MultiSyncCollector if cfg.sync_collector else MultiAsyncCollector
     return cls(env_fns, policy, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **kwargs)
 
@@ -196,7 +200,7 @@ def train(cfg: SwimmerConfig) -> dict:
     if cfg.workers > 0 and cfg.backend == "local":
         mp.set_start_method("fork", force=True)  # 0.1 s worker start instead of spawn's ~4 s
     torch.set_num_threads(cfg.threads)
-    task = NavigationConfig()
+    task = task_preset(cfg.task)
 
     # 1. policy and value: one network, two TensorDict views
     probe = CylinderNavigationEnv(1, sensors=cfg.sensors)
@@ -219,6 +223,7 @@ def train(cfg: SwimmerConfig) -> dict:
     resumes = 0
     if cfg.resume and ckpt_path.exists():
         state = load_checkpoint(ckpt_path, kind="training")
+        check_resumed_task(state, cfg, ckpt_path)
         ac.net.load_state_dict(state["policy"]["net"])
         trainer.load_state_dict(state["trainer"])
         record.load_state_dict(state["record"])
@@ -234,7 +239,7 @@ def train(cfg: SwimmerConfig) -> dict:
 
     # 6. collector (the envs' seed changes with each resume so a resumed run does not replay old episodes)
     collector = make_collector(cfg, ac.policy, seed=cfg.seed + 7919 * resumes)
-    eval_env = CylinderNavigationEnv(cfg.eval_episodes, sensors=cfg.sensors, device=cfg.device)
+    eval_env = CylinderNavigationEnv(cfg.eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
 
     def save(path: Path) -> None:
         save_checkpoint(path, {
@@ -286,7 +291,8 @@ def train(cfg: SwimmerConfig) -> dict:
     # 8. final deterministic evaluation and figures
     res = final_evaluation(cfg, run_dir, ac.policy, record, logger, task)
     summary = {
-        "run": cfg.run_name, "sensors": cfg.sensors, "seed": cfg.seed, "episodes": record.count,
+        "run": cfg.run_name, "sensors": cfg.sensors, "task": task_record(task), "seed": cfg.seed,
+        "episodes": record.count,
         "frames": trainer.frames, "gradient_steps": trainer.steps_done, "wall_seconds_this_session": wall,
         "frames_per_second": (trainer.frames - frames0) / wall, "gradient_steps_per_second":
         (trainer.steps_done - steps0) / wall, "resumes": resumes, "backend": cfg.backend,
@@ -299,13 +305,21 @@ def train(cfg: SwimmerConfig) -> dict:
     return summary
 
 
+def check_resumed_task(state: dict, cfg: SwimmerConfig, path: Path) -> None:
+    """A run resumes on the task it started on (checkpoints from before task presets were on the letter's)."""
+    was = state.get("config", {}).get("task", "letter")
+    if was != cfg.task:
+        raise ValueError(f"{path} was trained on the {was!r} task; resume it with --task {was} (or start a new run "
+                         f"with --name for the {cfg.task!r} task)")
+
+
 def final_evaluation(cfg: SwimmerConfig, run_dir: Path, policy, record: EpisodeRecord, logger,
                      task: NavigationConfig):
     """What every run ends with (single and stacked, `navrl.multirun`): the deterministic evaluation on the
     common evaluation episodes, `training_curve.png`, `trajectories.png` and the `final/success_rate` scalar."""
     import matplotlib.pyplot as plt
 
-    env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device)
+    env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
     res = evaluate(env, policy, cfg.final_eval_episodes, seed=EVAL_SEED)
     returns = record.column("returns")
     for fig, name in ((plot_training_curve(returns, record.moving_average(returns),
@@ -323,7 +337,8 @@ def summary_text(summary: dict, run_dir: Path) -> str:
     outcomes = ", ".join(f"{k} {v:.1%}" for k, v in ev["outcomes"].items() if k != "success")
     tt = ev["trip_time_success"]
     trip = f"T_f median {tt['median']:.1f}, mean {tt['mean']:.1f} D/U∞" if ev["success_rate"] > 0 else "no successes"
-    return (f"\n{summary['run']}: {summary['episodes']} episodes, {summary['frames']:,} transitions, "
+    return (f"\n{summary['run']} ({summary['task']['name']} task): {summary['episodes']} episodes, "
+            f"{summary['frames']:,} transitions, "
             f"{summary['gradient_steps']:,} gradient steps in {summary['wall_seconds_this_session'] / 60:.1f} min "
             f"({summary['frames_per_second']:.0f} transitions/s, {summary['gradient_steps_per_second']:.0f} steps/s)\n"
             f"deterministic evaluation, {ev['episodes']} episodes: success {ev['success_rate']:.1%} ({trip}); "

@@ -7,7 +7,9 @@ For K targets drawn from the target disk, one backward Hamilton–Jacobi solve e
 phase (continuous time, full flow knowledge). The RL policy and the planner's oracle (its optimal feedback heading)
 then swim the same episodes through the same environment (Euler, Δt = 0.3). Prints the distribution of
 T_RL / T_opt and T_oracle / T_opt over the episodes both reach, T_RL / T_oracle (same dynamics), and the episodes
-RL fails but the oracle reaches; draws the letter's Fig. 5 view for a short, a medium and a long trip.
+RL fails but the oracle reaches; draws the letter's Fig. 5 view for a short, a medium and a long trip.  The episodes
+and the planner's end constraint follow the policy's own task (`--task` to choose another): D/12 for the letter's,
+D/6 for the published one.
 """
 
 from __future__ import annotations
@@ -21,10 +23,11 @@ from pathlib import Path
 
 import torch
 
+from envs.navigation import TASKS, CylinderNavigationEnv, task_preset, task_record
 from envs.navigation.render import _plt, draw_flow
 from navrl.checkpoint import CheckpointError
 from navrl.evaluation import evaluate
-from navrl.export import env_for, load_policy
+from navrl.export import load_policy, task_config
 from navrl.planning import CYLINDER, extract_path, oracle_policy, sample_episodes
 from navrl.planning.evaluate import solve_targets, t_opt
 
@@ -79,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("results/optimal"), help="JSON and figure go here")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--task", choices=tuple(TASKS), default=None, help="task preset (default: the policy's own)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
@@ -89,11 +93,12 @@ def main(argv: list[str] | None = None) -> int:
 
     per_target = math.ceil(args.episodes / args.targets)
     n = per_target * args.targets
-    env = env_for(payload, min(n, 2500), device=args.device)
+    task = task_preset(args.task) if args.task else task_config(payload)
+    env = CylinderNavigationEnv(min(n, 2500), sensors=payload["sensors"], config=task, device=args.device)
     flow = env.flow
     eps = sample_episodes(args.targets, per_target, flow.shedding_period, args.seed)
     start = time.perf_counter()
-    plans = solve_targets(flow, eps["targets"], args.cache, spacing=args.spacing)
+    plans = solve_targets(flow, eps["targets"], args.cache, spacing=args.spacing, target_radius=task.success_radius)
     solve_s = time.perf_counter() - start
     topt = t_opt(plans, eps)
     finite = torch.isfinite(topt)
@@ -104,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     both = rl.success & oracle.success & finite
     rl_only_fail = ~rl.success & oracle.success & finite
     res = {
-        "checkpoint": str(args.checkpoint), "sensors": payload["sensors"], "episodes": n, "targets": args.targets,
+        "checkpoint": str(args.checkpoint), "sensors": payload["sensors"], "task": task_record(task),
+        "episodes": n, "targets": args.targets,
         "seed": args.seed, "solve_seconds": solve_s, "finite_t_opt": int(finite.sum()),
         "rl_success_rate": float(rl.success[finite].float().mean()),
         "oracle_success_rate": float(oracle.success[finite].float().mean()),

@@ -2,11 +2,13 @@
 
     python recipes/evaluate.py runs/velocity_seed0/policy.pt            # 2,500 episodes, mean heading
     python recipes/evaluate.py --policy naive --episodes 12500          # the letter's naive baseline
+    python recipes/evaluate.py --policy naive --episodes 12500 --task published   # success within D/6
     python recipes/evaluate.py CHECKPOINT --json out.json --png paths.png
 
 Prints success rate, how the failures ended and trip-time statistics; writes a JSON summary and a PNG of
 example trajectories over the vorticity field. The evaluation seed is fixed (distinct from training seeds), so
-every policy faces the same episodes.
+every policy faces the same episodes. A trained policy is evaluated on the task it was trained on unless `--task`
+names another; the summary says which.
 """
 
 from __future__ import annotations
@@ -19,10 +21,10 @@ from pathlib import Path
 
 import torch
 
-from envs.navigation import CylinderNavigationEnv, sensor_set_names
+from envs.navigation import TASKS, CylinderNavigationEnv, sensor_set_names, task_preset, task_record
 from navrl.checkpoint import CheckpointError
 from navrl.evaluation import evaluate
-from navrl.export import env_for, load_policy
+from navrl.export import load_policy, task_config
 from navrl.figures import plot_evaluation
 from navrl.policies import naive_policy
 
@@ -39,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=2500, help="number of episodes (default %(default)s)")
     p.add_argument("--batch", type=int, default=2500, help="swimmers simulated at once (default %(default)s)")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="evaluation seed (default %(default)s)")
+    p.add_argument("--task", choices=tuple(TASKS), default=None,
+                   help="task preset (default: the policy's own task; letter for --policy naive)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", type=Path, default=None, help="write the summary here")
     p.add_argument("--png", type=Path, default=None, help="write a trajectories figure here")
@@ -50,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     batch = min(args.batch, args.episodes)
     if args.policy == "naive":
         policy, name = naive_policy(), "naive"
-        env = CylinderNavigationEnv(batch, sensors=args.sensors, device=args.device)
+        env = CylinderNavigationEnv(batch, sensors=args.sensors, device=args.device, task=args.task or "letter")
     else:
         if not args.checkpoint:
             p.error("give a CHECKPOINT, or --policy naive")
@@ -60,14 +64,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         name = f"{payload['sensors']} ({args.checkpoint})"
-        env = env_for(payload, batch, device=args.device)
+        task = task_preset(args.task) if args.task else task_config(payload)
+        env = CylinderNavigationEnv(batch, sensors=payload["sensors"], config=task, device=args.device)
 
     start = time.perf_counter()
     result = evaluate(env, policy, args.episodes, seed=args.seed, progress=True)
     wall = time.perf_counter() - start
-    summary = {"policy": name, "wall_seconds": wall, **result.summary()}
+    summary = {"policy": name, "task": task_record(env.config), "wall_seconds": wall, **result.summary()}
 
     print(f"policy: {name}")
+    print(f"task: {summary['task']['name']} (success within {env.config.success_radius:.4g} D)")
     print(f"episodes: {result.episodes} (seed {args.seed}), {wall:.1f} s")
     print(f"success rate: {result.success_rate:.2%}")
     for k, v in result.failure_breakdown().items():

@@ -1,16 +1,18 @@
 """Reproduce the letter's study end to end: every swimmer x 5 seeds, the success table and the figures.
 
-    OMP_NUM_THREADS=1 python recipes/reproduce.py                 # the study: 3 swimmers x 5 seeds x 20,000 episodes
+    OMP_NUM_THREADS=1 python recipes/reproduce.py --task published   # the study: 3 swimmers x 5 seeds x 20,000 episodes
+    OMP_NUM_THREADS=1 python recipes/reproduce.py                 # the same on the letter's task (success within D/12)
     OMP_NUM_THREADS=1 python recipes/reproduce.py --quick         # every output in < 15 min on 2 cores (small budget)
     python recipes/reproduce.py --swimmers velocity --seeds 3 --episodes 5000 --out results/velocity_only
     python recipes/reproduce.py --resume                          # continue an interrupted study
     python recipes/reproduce.py --paper --out results/paper       # the letter's V-RACER values (lr, N, N_min, F)
     python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.distributed)
 
-Training: the runs train together in one process with stacked parameters (`navrl.multirun`, equal to separate
-`train(cfg)` runs up to floating-point noise), one stack per observation size (`--stack size`: flow-blind's
-seeds; vorticity's and velocity's seeds together) or per swimmer (`--stack swimmer`); every hyper-parameter is
-`SwimmerConfig()`'s default at run time, `--set NAME=VALUE` overrides any of them.  Evaluation: each run on
+Training: the runs train in stacks with stacked parameters (`navrl.multirun`, equal to separate `train(cfg)` runs
+up to floating-point noise), in `--processes` processes side by side (default: one per core, one torch thread each),
+the runs dealt to processes and stacks so that the slowest process finishes first (`navrl.multirun.schedule`);
+every hyper-parameter is `SwimmerConfig()`'s default at run time, `--set NAME=VALUE` overrides any of them, and
+`--task` picks the task preset (letter: success within D/12; published: D/6).  Evaluation: each run on
 `--eval-episodes` (2,500) deterministic episodes with the common evaluation seed, the naive policy on
 `--naive-episodes` (12,500).
 
@@ -37,14 +39,14 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import TASKS, CylinderNavigationEnv, NavigationConfig, task_preset, task_record
 from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, _plt, draw_flow, plot_trajectories
 from navrl.checkpoint import load_checkpoint
 from navrl.evaluation import EvaluationResult, evaluate
 from navrl.export import load_policy
 from navrl.figures import plot_heading_field
 from navrl.monitor import EpisodeRecord, ResumableTensorboardLogger
-from navrl.multirun import observation_dim, train_many
+from navrl.multirun import plan_processes, train_in_processes
 from navrl.policies import naive_policy
 from navrl.train import EVAL_SEED, PAPER, SwimmerConfig
 
@@ -52,6 +54,8 @@ SWIMMERS = ("flow_blind", "vorticity", "velocity")
 #: the letter's success rates (percent) and how it states them
 LETTER = {"naive": (1.2, "1.2 %"), "flow_blind": (40.0, "nearly 40 %"), "vorticity": (47.2, "47.2 %"),
           "velocity": (100.0, "near 100 %")}
+#: the published version's success rates (percent): mean and one std over its 5 trainings, 12,500 test episodes
+PUBLISHED = {"naive": (1.3, 0.4), "flow_blind": (39.4, 5.8), "vorticity": (47.2, 8.7), "velocity": (99.9, 0.1)}
 LABELS = {"naive": "naive", "flow_blind": "flow-blind", "vorticity": "vorticity", "velocity": "velocity"}
 #: --quick: a smoke-sized study (2 seeds, short training, smaller evaluations) that still writes every output
 QUICK = {"seeds": 2, "episodes": 1200, "eval_episodes": 1000, "naive_episodes": 5000,
@@ -71,6 +75,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per run (default 2500)")
     p.add_argument("--naive-episodes", type=int, default=None, help="evaluation episodes of the naive policy "
                                                                     "(default 12500)")
+    p.add_argument("--task", choices=tuple(TASKS), default="letter",
+                   help="task preset of every run and evaluation: letter (success within D/12, the default) or "
+                        "published (D/6, the Nature Communications version)")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     p.add_argument("--quick", action="store_true", help="small budget, every figure, < 15 min on 2 cores")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
@@ -80,10 +87,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         ", ".join(f"{k}={v:g}" for k, v in PAPER.items()) + "); --set and --quick still win")
     p.add_argument("--resume", action="store_true", help="continue the runs found in <out>/runs")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local: each swimmer's seeds stacked in this process; ray: one train() per Ray task")
-    p.add_argument("--stack", choices=("size", "swimmer"), default="size",
-                   help="local backend: size, one stack per observation size (flow-blind x seeds; vorticity and "
-                        "velocity x seeds together); swimmer, one stack per swimmer")
+                   help="local: stacked runs in --processes processes on this machine; ray: one train() per Ray task")
+    p.add_argument("--processes", type=int, default=min(2, os.cpu_count() or 1),
+                   help="local backend: training processes side by side, one torch thread each (default: one per "
+                        "core, at most 2)"),
     p.add_argument("--ray-address", default=None, help="Ray cluster for --backend ray (default: a local Ray)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: the two cores are shared)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -96,6 +103,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.overrides = {**(PAPER if args.paper else {}), **quick.get("set", {}), **parse_overrides(args.set)}
     if args.seeds < 1 or args.episodes < 1 or args.eval_episodes < 1 or args.naive_episodes < 1:
         p.error("--seeds, --episodes, --eval-episodes and --naive-episodes must be positive")
+    if args.processes < 1:
+        p.error("--processes must be at least 1")
     return args
 
 
@@ -120,7 +129,7 @@ def parse_overrides(items: list[str]) -> dict:
 def study_configs(args: argparse.Namespace) -> dict[str, list[SwimmerConfig]]:
     """One config per (swimmer, seed): `SwimmerConfig()` defaults, the study's budget, collection in-process."""
     runs_dir = args.out / "runs"
-    base = dataclasses.replace(SwimmerConfig(), **args.overrides)
+    base = dataclasses.replace(SwimmerConfig(), task=args.task, **args.overrides)
     return {s: [dataclasses.replace(base, sensors=s, seed=args.first_seed + i, episodes=args.episodes, workers=0,
                                     out_dir=str(runs_dir), name="", resume=args.resume, threads=args.threads,
                                     progress=not args.no_progress)
@@ -130,51 +139,39 @@ def study_configs(args: argparse.Namespace) -> dict[str, list[SwimmerConfig]]:
 
 # ---------------------------------------------------------------------------------------------------- training
 def train_study(configs: dict[str, list[SwimmerConfig]], backend: str, ray_address: str | None,
-                stack: str = "size") -> dict[str, float]:
-    """Train every run; returns the training wall time per stack (see `stack_groups`; the whole Ray sweep for
-    `ray`)."""
-    walls = {}
+                processes: int = 1) -> dict:
+    """Train every run; returns where the training time went: per process its plan, estimate, stacks' wall times
+    and its own wall time (the whole Ray sweep for `ray`)."""
+    runs = [c for cfgs in configs.values() for c in cfgs]
     if backend == "ray":
         from navrl.distributed import run_on_ray  # imports Ray only when called
 
         t = time.perf_counter()
         try:  # one train() per Ray task, 1 + workers (= 1) Ray CPUs each: the cluster's CPUs bound the parallelism
-            run_on_ray([c for cfgs in configs.values() for c in cfgs], address=ray_address)
+            run_on_ray(runs, address=ray_address)
         except ImportError as err:  # Ray missing: its message names the extra to install
             raise SystemExit(f"error: {err}") from err
-        walls["all (ray)"] = time.perf_counter() - t
-        return walls
-    for group in stack_groups(list(configs), stack):
-        t = time.perf_counter()
-        train_many([c for swimmer in group for c in configs[swimmer]])
-        walls["+".join(group)] = time.perf_counter() - t
-    return walls
-
-
-def stack_groups(swimmers: list[str], stack: str = "size") -> list[list[str]]:
-    """Which swimmers train in one stack: ``"size"``, every swimmer whose observation has the same size (vorticity
-    and velocity both sense 4 values, so their 10 runs share one stack; flow-blind's 5 runs form another), since a
-    larger stack amortises the per-step overhead over more runs (``benchmarks/bench_multirun.py``); ``"swimmer"``,
-    one stack per swimmer."""
-    if stack == "swimmer":
-        return [[s] for s in swimmers]
-    groups: dict[int, list[str]] = {}
-    for s in swimmers:
-        groups.setdefault(observation_dim(s), []).append(s)
-    return list(groups.values())
+        return {"ray": {"wall_seconds": time.perf_counter() - t}}
+    plans = plan_processes(runs, processes)
+    for i, plan in enumerate(plans):
+        print(f"process {i}: {plan.describe()}", flush=True)
+    try:
+        return {"processes": train_in_processes(plans)}
+    except RuntimeError as err:
+        raise SystemExit(f"error: {err}") from err
 
 
 # ---------------------------------------------------------------------------------------------------- evaluation
-def evaluate_policy_file(path: Path, episodes: int, keep: int = 30) -> EvaluationResult:
-    """The exported policy on the common evaluation episodes (the batch `train` uses: one env of `episodes`
-    swimmers up to 2,500, so these are the episodes of the run's own final evaluation)."""
+def evaluate_policy_file(path: Path, episodes: int, task: NavigationConfig, keep: int = 30) -> EvaluationResult:
+    """The exported policy on the common evaluation episodes of `task` (the batch `train` uses: one env of
+    `episodes` swimmers up to 2,500, so these are the episodes of the run's own final evaluation)."""
     policy, payload = load_policy(path)
-    env = CylinderNavigationEnv(min(episodes, 2500), sensors=payload["sensors"])
+    env = CylinderNavigationEnv(min(episodes, 2500), sensors=payload["sensors"], config=task)
     return evaluate(env, policy, episodes, seed=EVAL_SEED, keep_trajectories=keep)
 
 
-def evaluate_naive(episodes: int, keep: int = 30) -> EvaluationResult:
-    env = CylinderNavigationEnv(min(episodes, 2500), sensors="flow_blind")
+def evaluate_naive(episodes: int, task: NavigationConfig, keep: int = 30) -> EvaluationResult:
+    env = CylinderNavigationEnv(min(episodes, 2500), sensors="flow_blind", config=task)
     return evaluate(env, naive_policy(), episodes, seed=EVAL_SEED, keep_trajectories=keep)
 
 
@@ -229,9 +226,10 @@ def convection_speed(flow, x_range: tuple[float, float] = (3.0, 12.0), rows: tup
 
 
 @torch.no_grad()
-def rollout(policy, sensors: str, start, target, start_time: float) -> dict[str, np.ndarray]:
+def rollout(policy, sensors: str, start, target, start_time: float,
+            task: NavigationConfig | None = None) -> dict[str, np.ndarray]:
     """One deterministic episode from a given start, target and flow time: positions, headings, times."""
-    env = CylinderNavigationEnv(1, sensors=sensors, compile_flow=False)
+    env = CylinderNavigationEnv(1, sensors=sensors, compile_flow=False, config=task)
     td = env.reset(TensorDict({"start": torch.as_tensor(start, dtype=torch.float32).reshape(1, 2),
                                "target": torch.as_tensor(target, dtype=torch.float32).reshape(1, 2),
                                "start_time": torch.tensor([[float(start_time)]])}, [1]))
@@ -273,7 +271,8 @@ def fig_training_curves(records: dict[str, list[tuple[int, torch.Tensor]]]):
 
 
 def fig_success_rates(table: dict[str, dict]):
-    """(b) success rate: ours (mean ± one std over seeds) as bars, the letter's values overlaid."""
+    """(b) success rate: ours (mean ± one std over seeds) as bars, the letter's values and the published ones
+    (mean ± std over its 5 trainings) overlaid."""
     plt = _plt()
     names = list(table)
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
@@ -281,11 +280,14 @@ def fig_success_rates(table: dict[str, dict]):
     means = [100 * table[n]["success_mean"] for n in names]
     stds = [100 * (table[n]["success_std"] or 0.0) for n in names]
     bars = ax.bar(xs, means, yerr=stds, capsize=5, color="#4a90c2", label="ours (mean ± std over seeds)")
-    ax.plot(xs, [LETTER[n][0] for n in names], "D", color="k", ms=7, label="letter")
+    ax.plot(xs - 0.12, [LETTER[n][0] for n in names], "D", color="k", ms=6, label="letter")
+    ax.errorbar(xs + 0.12, [PUBLISHED[n][0] for n in names], yerr=[PUBLISHED[n][1] for n in names], fmt="o",
+                color="#d95f02", ms=6, capsize=4, label="published (mean ± std)")
     for x, n, b in zip(xs, names, bars, strict=True):
         ax.annotate(f"{100 * table[n]['success_mean']:.1f} %", (x, b.get_height()), textcoords="offset points",
                     xytext=(0, 4 + 0.0), ha="center", fontsize=8)
-    ax.set_xticks(xs, [f"{LABELS[n]}\n(letter {LETTER[n][1]})" for n in names])
+    ax.set_xticks(xs, [f"{LABELS[n]}\n(published {PUBLISHED[n][0]:g} ± {PUBLISHED[n][1]:g})" for n in names],
+                  fontsize=8)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     ax.legend(loc="upper left")
@@ -357,7 +359,8 @@ def fig_wake_frame(path: dict[str, np.ndarray], flow, task: NavigationConfig, sp
     return fig
 
 
-def pick_wake_path(res: EvaluationResult, policy, sensors: str) -> dict[str, np.ndarray]:
+def pick_wake_path(res: EvaluationResult, policy, sensors: str,
+                   task: NavigationConfig | None = None) -> dict[str, np.ndarray]:
     """A successful evaluation episode that spends longest inside the wake, replayed step by step (headings)."""
     best, best_steps = 0, -1
     traj = res.trajectories.numpy()
@@ -367,7 +370,7 @@ def pick_wake_path(res: EvaluationResult, policy, sensors: str) -> dict[str, np.
         steps = int((np.abs(p[:, 1]) < 1.5).sum()) if bool(res.success[i]) else -1
         if steps > best_steps:
             best, best_steps = i, steps
-    return rollout(policy, sensors, res.start[best], res.target[best], float(res.start_time[best]))
+    return rollout(policy, sensors, res.start[best], res.target[best], float(res.start_time[best]), task)
 
 
 # ---------------------------------------------------------------------------------------------------- outputs
@@ -385,11 +388,26 @@ def write_tables(out: Path, runs: list[dict], table: dict[str, dict]) -> None:
     with open(out / "swimmers.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["swimmer", "runs", "evaluation_episodes", "success_mean_percent", "success_std_percent",
-                    "letter_percent", "letter_states"])
+                    "letter_percent", "letter_states", "published_mean_percent", "published_std_percent",
+                    "difference_in_published_std"])
+        gaps = versus_published(table)
         for name, row in table.items():
             std = row["success_std"]
             w.writerow([name, row["runs"], row["episodes"], f"{100 * row['success_mean']:.2f}",
-                        "" if std is None else f"{100 * std:.2f}", LETTER[name][0], LETTER[name][1]])
+                        "" if std is None else f"{100 * std:.2f}", LETTER[name][0], LETTER[name][1],
+                        PUBLISHED[name][0], PUBLISHED[name][1], f"{gaps[name]['difference_in_published_std']:.2f}"])
+
+
+def versus_published(table: dict[str, dict]) -> dict[str, dict]:
+    """Ours minus the published mean, in percentage points and in units of the published std over trainings;
+    `beyond_two_std` flags the differences the README must explain."""
+    out = {}
+    for name, row in table.items():
+        mean, std = PUBLISHED[name]
+        diff = 100 * row["success_mean"] - mean
+        out[name] = {"difference_points": diff, "difference_in_published_std": diff / std,
+                     "beyond_two_std": abs(diff) > 2 * std}
+    return out
 
 
 def finite(obj):
@@ -425,16 +443,18 @@ def main(argv: list[str] | None = None) -> dict:
     (runs_dir / ".gitignore").write_text("# training runs: checkpoints and logs, too large to commit\n*\n")
 
     # 1. training
-    train_walls = train_study(configs, args.backend, args.ray_address, stack=args.stack)
+    task = task_preset(args.task)
+    print(f"task: {args.task} (success within {task.success_radius:.4g} D); {sum(map(len, configs.values()))} "
+          f"runs of {args.episodes:,} episodes", flush=True)
+    train_walls = train_study(configs, args.backend, args.ray_address, processes=args.processes)
     t_train = time.perf_counter()
 
     # 2. evaluation of every run and of the naive policy, on the common evaluation episodes
-    task = NavigationConfig()
     run_rows, evals, records = [], {}, {}
     for swimmer, cfgs in configs.items():
         for cfg in cfgs:
             run_dir = runs_dir / cfg.run_name
-            res = evaluate_policy_file(run_dir / "policy.pt", args.eval_episodes)
+            res = evaluate_policy_file(run_dir / "policy.pt", args.eval_episodes, task)
             summary = json.loads((run_dir / "summary.json").read_text())
             returns = load_checkpoint(run_dir / "checkpoint.pt", kind="training")["record"]["returns"]
             evals.setdefault(swimmer, []).append((cfg, res))
@@ -446,7 +466,7 @@ def main(argv: list[str] | None = None) -> dict:
                              "evaluation_episodes": res.episodes, "training_episodes": summary["episodes"],
                              "transitions": summary["frames"], "gradient_steps": summary["gradient_steps"],
                              "training_backend": summary.get("backend", "local")})
-    naive = evaluate_naive(args.naive_episodes)
+    naive = evaluate_naive(args.naive_episodes, task)
     table = {"naive": {"runs": 1, "episodes": naive.episodes, "success_mean": naive.success_rate,
                        "success_std": None}}
     for swimmer, pairs in evals.items():
@@ -475,7 +495,7 @@ def main(argv: list[str] | None = None) -> dict:
              "heading_fields": save_figure(fig_heading_fields(policies), fig_dir / "heading_fields.png", logger,
                                                "heading_fields")}
     wake_swimmer = "velocity" if "velocity" in representative else next(iter(representative))
-    path = pick_wake_path(representative[wake_swimmer][0], policies[wake_swimmer][0], wake_swimmer)
+    path = pick_wake_path(representative[wake_swimmer][0], policies[wake_swimmer][0], wake_swimmer, task)
     paths["wake_frame"] = save_figure(fig_wake_frame(path, flow, task, wake["speed"]),
                                           fig_dir / "wake_frame.png", logger, "wake_frame")
     for name, row in table.items():
@@ -489,7 +509,7 @@ def main(argv: list[str] | None = None) -> dict:
         "study": {"swimmers": list(configs), "seeds": [c.seed for c in next(iter(configs.values()))],
                   "training_episodes": args.episodes, "evaluation_episodes_per_run": args.eval_episodes,
                   "naive_episodes": args.naive_episodes, "evaluation_seed": EVAL_SEED, "quick": args.quick,
-                  "backend": args.backend, "stack": args.stack,
+                  "backend": args.backend, "processes": args.processes, "task": task_record(task),
                   "overrides": {k: (list(v) if isinstance(v, tuple) else v) for k, v in args.overrides.items()},
                   "config": dataclasses.asdict(next(iter(configs.values()))[0]), "command": sys.argv if argv is None
                   else ["recipes/reproduce.py", *argv], "torch_threads": torch.get_num_threads(),
@@ -497,6 +517,8 @@ def main(argv: list[str] | None = None) -> dict:
         "wall_seconds": {"training": train_walls, "training_total": t_train - started, "evaluation": t_eval - t_train,
                          "figures": time.perf_counter() - t_eval, "total": time.perf_counter() - started},
         "letter_percent": {n: {"value": LETTER[n][0], "states": LETTER[n][1]} for n in order},
+        "published_percent": {n: {"mean": PUBLISHED[n][0], "std": PUBLISHED[n][1]} for n in order},
+        "versus_published": versus_published(table),
         "swimmers": table,
         "runs": run_rows,
         "naive": naive.summary(),
@@ -512,11 +534,15 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def print_table(table: dict[str, dict], summary: dict) -> None:
-    print(f"\n{'swimmer':12s} {'ours (mean ± std over seeds)':>30s} {'letter':>14s}")
+    print(f"\ntask: {summary['study']['task']['name']}")
+    print(f"{'swimmer':12s} {'ours (mean ± std over seeds)':>30s} {'letter':>12s} {'published':>13s} {'gap/std':>8s}")
+    gaps = summary["versus_published"]
     for name, row in table.items():
         std = "" if row["success_std"] is None else f" ± {100 * row['success_std']:.1f}"
         ours = f"{100 * row['success_mean']:.1f}{std} % ({row['runs']} run{'s' if row['runs'] > 1 else ''})"
-        print(f"{LABELS[name]:12s} {ours:>30s} {LETTER[name][1]:>14s}")
+        published = f"{PUBLISHED[name][0]:g} ± {PUBLISHED[name][1]:g} %"
+        print(f"{LABELS[name]:12s} {ours:>30s} {LETTER[name][1]:>12s} {published:>13s} "
+              f"{gaps[name]['difference_in_published_std']:+8.1f}")
     for check, ok in summary["checks"].items():
         print(f"{check}: {'yes' if ok else 'NO'}")
     w = summary["wall_seconds"]

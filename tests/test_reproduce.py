@@ -104,6 +104,11 @@ def test_options():
         reproduce.parse_args(["--set", "no_such_field=1"])
     assert reproduce.parse_args(["--paper"]).overrides == reproduce.PAPER
     assert reproduce.parse_args(["--paper", "--set", "lr=2e-4"]).overrides["lr"] == 2e-4
-    assert args.stack == "size" and reproduce.parse_args(["--stack", "swimmer"]).stack == "swimmer"
-    assert reproduce.stack_groups(list(reproduce.SWIMMERS)) == [["flow_blind"], ["vorticity", "velocity"]]
-    assert reproduce.stack_groups(["velocity", "flow_blind"], "swimmer") == [["velocity"], ["flow_blind"]]
+    assert args.task == "letter" and all(c.task == "letter" for c in configs["velocity"])
+    published = reproduce.study_configs(reproduce.parse_args(["--task", "published"]))
+    assert {c.task for cfgs in published.values() for c in cfgs} == {"published"}
+    with pytest.raises(SystemExit):
+        reproduce.parse_args(["--task", "no_such_task"])
+    with pytest.raises(SystemExit):
+        reproduce.parse_args(["--processes", "0"])
+    assert reproduce.parse_args(["--processes", "1"]).processes == 1

@@ -1,12 +1,17 @@
 """The navigation task: point swimmers crossing the cylinder wake, as TorchRL and gymnasium environments."""
 
-from .config import NavigationConfig
+from .config import ARRIVAL_RULES, TASKS, NavigationConfig, task_name, task_preset, task_record
 from .env import INFO_KEYS, CylinderNavigationEnv
 from .gym_env import CylinderWakeEnv
 from .sensors import FlowProbe, RelativePosition, Sensor, SensorReading, register_sensor_set, sensor_set_names
 from .swimmers import COLLISION, EXIT, FAILURE_NAMES, NONE, TIMEOUT, SwimmerBatch
 
 __all__ = [
+    "ARRIVAL_RULES",
+    "TASKS",
+    "task_name",
+    "task_preset",
+    "task_record",
     "COLLISION",
     "CylinderWakeEnv",
     "EXIT",

@@ -1,8 +1,15 @@
-"""Every number of the navigation task (see README, "The navigation task"), with the letter's values as defaults."""
+"""Every number of the navigation task (see README, "The navigation task"), with the letter's values as defaults.
+
+Two named presets (`TASKS`): ``"letter"`` is `NavigationConfig()` exactly as the arXiv letter states it (success
+within D/12); ``"published"`` is the peer-reviewed version of the same study (Nature Communications 12, 7143, 2021),
+which states the arrival radius as D/6 for the RL episodes and the optimal-control end constraint alike (see
+`docs/study.md`).  Every result says which task it was measured on: `task_name(config)` gives the preset's name,
+or ``"custom"`` for any other numbers.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -31,8 +38,15 @@ class NavigationConfig:
     #: −T_f + w‖X_start − X_target‖/U_swim + bonus (the letter's eq. 4); False uses eq. 3 literally, whose sum
     #: differs from eq. 4 by w·‖X_N − X_target‖/U_swim ≤ 1.04
     exact_total_reward: bool = True
+    #: how arrival is judged: ``"step_end"`` (the letter: the position after each Euler step lies within the success
+    #: radius) or ``"segment"`` (the straight segment a step sweeps comes within it: closest approach)
+    arrival: str = "step_end"
 
     def __post_init__(self) -> None:
+        if self.arrival not in ARRIVAL_RULES:
+            raise ValueError(f"arrival must be one of {ARRIVAL_RULES}, got {self.arrival!r}")
+        if self.success_radius <= 0:
+            raise ValueError(f"success_radius must be positive, got {self.success_radius}")
         if self.swim_speed <= 0 or self.dt <= 0:
             raise ValueError("swim_speed and dt must be positive")
         if self.max_steps < 1:
@@ -50,3 +64,46 @@ class NavigationConfig:
     @property
     def time_limit(self) -> float:
         return self.max_steps * self.dt
+
+
+#: how arrival can be judged (`NavigationConfig.arrival`)
+ARRIVAL_RULES = ("step_end", "segment")
+
+#: the named tasks: the letter's (D/12) and the published version's (D/6); nothing else differs between the texts
+#: for the cylinder task (swim speed, Δt, disks, reward and the network are the same in both)
+TASKS: dict[str, NavigationConfig] = {
+    "letter": NavigationConfig(),
+    "published": NavigationConfig(success_radius=1.0 / 6.0),
+}
+
+
+def task_preset(name: str, **overrides) -> NavigationConfig:
+    """The named task (`TASKS`), optionally with some numbers changed (then `task_name` says ``"custom"``)."""
+    if isinstance(name, NavigationConfig):
+        return replace(name, **overrides) if overrides else name
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}: choose one of {', '.join(TASKS)}")
+    return replace(TASKS[name], **overrides) if overrides else TASKS[name]
+
+
+def task_name(config: NavigationConfig) -> str:
+    """The preset `config` equals (``"letter"``, ``"published"``), else ``"custom"``."""
+    for name, preset in TASKS.items():
+        if preset == config:
+            return name
+    return "custom"
+
+
+def task_record(config: NavigationConfig) -> dict:
+    """What a summary, checkpoint or policy file stores about its task: the preset's name and every number."""
+    numbers = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()}
+    return {"name": task_name(config), **numbers}
+
+
+def resolve_task(config: NavigationConfig | None, task: str | None, overrides: dict | None = None) -> NavigationConfig:
+    """The task an env is built for: `config`, or the preset named `task` (default ``"letter"``), with keyword
+    `overrides` of its numbers; giving both `config` and `task` is an error (which one would win?)."""
+    if config is not None and task is not None:
+        raise ValueError(f"give config or task, not both (task={task!r})")
+    config = config if config is not None else task_preset(task or "letter")
+    return replace(config, **overrides) if overrides else config

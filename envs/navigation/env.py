@@ -11,7 +11,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from ..flow_field import FlowField
-from .config import NavigationConfig
+from .config import NavigationConfig, resolve_task
 from .sensors import Sensor, resolve_sensors
 from .swimmers import SwimmerBatch
 
@@ -49,6 +49,7 @@ class CylinderNavigationEnv(EnvBase):
             velocity_gradient, pressure, ...) or a list of `Sensor` objects.
         flow: a `FlowField`, a dataset path, or None for the packaged Re = 400 wake.
         config: task numbers (`NavigationConfig`); keyword overrides of it are accepted too.
+        task: a named task instead of `config`: ``"letter"`` (the default, D/12) or ``"published"`` (D/6).
         sensor_noise: if given, the std of Gaussian noise on every flow sensor.
         compile_flow: fuse flow sampling with `torch.compile` (default: on for batches ≥ 256).
         seed: seeds the env's generator (starts, targets, phases, sensor noise).
@@ -60,6 +61,7 @@ class CylinderNavigationEnv(EnvBase):
         sensors: str | Sequence[Sensor] = "velocity",
         flow: FlowField | str | Path | None = None,
         config: NavigationConfig | None = None,
+        task: str | None = None,
         sensor_noise: float | None = None,
         device: torch.device | str = "cpu",
         compile_flow: bool | None = None,
@@ -67,9 +69,7 @@ class CylinderNavigationEnv(EnvBase):
         **config_overrides,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([num_swimmers]))
-        config = config or NavigationConfig()
-        if config_overrides:
-            config = NavigationConfig(**{**config.__dict__, **config_overrides})
+        config = resolve_task(config, task, config_overrides)
         self.config = config
         self.sensor_set = sensors if isinstance(sensors, str) else "custom"
         sensor_list = resolve_sensors(sensors, sensor_noise)

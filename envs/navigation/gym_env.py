@@ -2,6 +2,7 @@
 
     import envs, gymnasium
     env = gymnasium.make("navrl/CylinderWake-v0", sensors="velocity")
+    env = gymnasium.make("navrl/CylinderWake-v0", sensors="velocity", task="published")   # success within D/6
 
 The dynamics are the batched env's (`SwimmerBatch` with one swimmer). The heading is a Box(−π, π) action (only
 cos θ and sin θ matter, and SB3 wants bounded actions). The last step's `info["is_success"]` tells the outcome.
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 
 from ..flow_field import FlowField
-from .config import NavigationConfig
+from .config import NavigationConfig, resolve_task
 from .sensors import resolve_sensors
 from .swimmers import FAILURE_NAMES, SwimmerBatch
 
@@ -39,13 +40,12 @@ class CylinderWakeEnv(gym.Env):
         sensors: str = "velocity",
         flow: str | Path | FlowField | None = None,
         config: NavigationConfig | None = None,
+        task: str | None = None,
         sensor_noise: float | None = None,
         render_mode: str | None = None,
         **config_overrides,
     ) -> None:
-        config = config or NavigationConfig()
-        if config_overrides:
-            config = NavigationConfig(**{**config.__dict__, **config_overrides})
+        config = resolve_task(config, task, config_overrides)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         sensor_list = resolve_sensors(sensors, sensor_noise)

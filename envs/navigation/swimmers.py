@@ -155,7 +155,14 @@ class SwimmerBatch:
         dist = (new_pos - self.target).norm(dim=-1)
         x, y = new_pos[:, 0], new_pos[:, 1]
         x0, x1, y0, y1 = self._area
-        success = active & (dist < cfg.success_radius)
+        if cfg.arrival == "segment":  # closest approach of the swept segment X_n -> X_{n+1} to the target
+            seg = new_pos - self.position
+            rel = self.target - self.position
+            s = ((rel * seg).sum(-1) / seg.square().sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
+            arrival_dist = (rel - s.unsqueeze(-1) * seg).norm(dim=-1)
+        else:
+            arrival_dist = dist
+        success = active & (arrival_dist < cfg.success_radius)
         collision = active & ~success & (x * x + y * y < cfg.cylinder_radius**2)
         exited = active & ~success & ~collision & ((x < x0) | (x > x1) | (y < y0) | (y > y1))
         terminated = success | collision | exited

@@ -10,11 +10,13 @@
   ``EpisodeStorage`` whose tensors are slice k of shared arena tensors, so the per-step memory kernels run once
   for all runs;
 * :class:`StackedVRACER` — the stacked gradient step;
-* :func:`train_many` — the training loop (``navrl.train.train`` for K runs).
+* :func:`train_many` — the training loop (``navrl.train.train`` for K runs);
+* :func:`plan_processes` / :func:`train_in_processes` — many stacks on a few cores, one process per core.
 """
 
 from .arena import ArenaEpisodeStorage, MemoryArena, arena_gather, arena_replay_update
 from .learner import StackedVRACER, stacked_vracer_core
+from .schedule import ProcessPlan, plan_processes, train_in_processes
 from .stacked_adam import StackedAdam
 from .stacked_net import RunView, StackedActorCritic
 from .trainer import (
@@ -32,6 +34,7 @@ __all__ = [
     "ArenaEpisodeStorage",
     "MemoryArena",
     "MultiRunTrainer",
+    "ProcessPlan",
     "RunRNG",
     "RunView",
     "StackedAdam",
@@ -42,6 +45,8 @@ __all__ = [
     "check_stackable",
     "configs_for_seeds",
     "observation_dim",
+    "plan_processes",
     "stacked_vracer_core",
+    "train_in_processes",
     "train_many",
 ]

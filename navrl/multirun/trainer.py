@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_preset, task_record
 from envs.navigation.sensors import resolve_sensors
 from navrl.checkpoint import load_checkpoint, save_checkpoint
 from navrl.export import export_policy, policy_payload
@@ -38,7 +38,14 @@ from navrl.loss import VRACERLoss
 from navrl.monitor import EpisodeRecord, ResumableTensorboardLogger
 from navrl.networks import actor_critic_modules, make_actor_critic
 from navrl.replay import ReFERReplayBuffer
-from navrl.train import SwimmerConfig, final_evaluation, finished_episodes, log_periodic_evaluation, make_collector
+from navrl.train import (
+    SwimmerConfig,
+    check_resumed_task,
+    final_evaluation,
+    finished_episodes,
+    log_periodic_evaluation,
+    make_collector,
+)
 from navrl.training import gradient_steps_owed
 
 from .arena import ArenaEpisodeStorage, MemoryArena
@@ -137,11 +144,12 @@ class _Run:
         return self.run_dir / "checkpoint.pt"
 
 
-def train_many(configs: list[SwimmerConfig], progress: bool | None = None) -> list[dict]:
+def train_many(configs: list[SwimmerConfig], progress: bool | None = None, position: int = 0) -> list[dict]:
     """Train the runs of `configs` (one network and learner set-up, sensor sets of one
     observation size: see `check_stackable`) together; returns each run's summary,
-    in order, as `train` returns and writes it (plus the stacking details)."""
-    return MultiRunTrainer(configs, progress=progress).train()
+    in order, as `train` returns and writes it (plus the stacking details).  `position`: the progress bar's line
+    (processes training side by side, `navrl.multirun.schedule`)."""
+    return MultiRunTrainer(configs, progress=progress, position=position).train()
 
 
 class MultiRunTrainer:
@@ -152,15 +160,16 @@ class MultiRunTrainer:
     evaluation, checkpoints, freezing finished runs).
     """
 
-    def __init__(self, configs: list[SwimmerConfig], progress: bool | None = None):
+    def __init__(self, configs: list[SwimmerConfig], progress: bool | None = None, position: int = 0):
         configs = list(configs)
         check_stackable(configs)
         self.configs = configs
         cfg0 = configs[0]
         torch.set_num_threads(cfg0.threads)
-        self.task = task = NavigationConfig()
+        self.task = task = task_preset(cfg0.task)
         self._outer_rng = torch.get_rng_state()
         self.show = any(c.progress for c in configs) if progress is None else progress
+        self.position = position
 
         # 1. each run's network, initialised from its seed exactly as `train` does, then stacked
         self.runs: list[_Run] = []
@@ -195,7 +204,9 @@ class MultiRunTrainer:
         # resume: everything but the envs' episodes in flight, which restart (as in `train`)
         for r in self.runs:
             if r.cfg.resume and r.ckpt_path.exists():
-                _load_run(r, load_checkpoint(r.ckpt_path, kind="training"), stack, self.learner)
+                state = load_checkpoint(r.ckpt_path, kind="training")
+                check_resumed_task(state, r.cfg, r.ckpt_path)
+                _load_run(r, state, stack, self.learner)
             r.run_dir.mkdir(parents=True, exist_ok=True)
             start = r.record.count
             r.logger = ResumableTensorboardLogger(r.cfg.run_name, log_dir=r.cfg.out_dir + "/tensorboard",
@@ -205,7 +216,8 @@ class MultiRunTrainer:
             with r.rng:  # the collector is built where `train` builds it in the run's RNG stream
                 r.collector = make_collector(r.cfg, r.policy, seed=r.cfg.seed + 7919 * r.resumes)
             r.iterator = iter(r.collector)
-            r.eval_env = CylinderNavigationEnv(r.cfg.eval_episodes, sensors=r.cfg.sensors, device=r.cfg.device)
+            r.eval_env = CylinderNavigationEnv(r.cfg.eval_episodes, sensors=r.cfg.sensors, device=r.cfg.device,
+                                               config=task)
             r.frames0, r.steps0 = r.frames, r.steps_done
             r.next_eval = (start // r.cfg.eval_every + 1) * r.cfg.eval_every
             r.next_ckpt = (start // r.cfg.checkpoint_every + 1) * r.cfg.checkpoint_every
@@ -277,7 +289,7 @@ class MultiRunTrainer:
         self.t0 = last_log = time.perf_counter()
         self._bar = tqdm(total=sum(c.episodes for c in self.configs),
                          initial=sum(min(r.record.count, r.cfg.episodes) for r in self.runs), unit="ep",
-                         disable=not self.show,
+                         disable=not self.show, position=self.position, dynamic_ncols=True,
                          desc="+".join(dict.fromkeys(c.sensors for c in self.configs)) + f" x{len(self.runs)}")
         try:
             for r in self.runs:
@@ -376,7 +388,8 @@ def _finish(r: _Run, stack: StackedActorCritic, learner: StackedVRACER, task: Na
                   task)
     res = final_evaluation(cfg, r.run_dir, r.policy, r.record, r.logger, task)
     r.summary = {
-        "run": cfg.run_name, "sensors": cfg.sensors, "seed": cfg.seed, "episodes": r.record.count,
+        "run": cfg.run_name, "sensors": cfg.sensors, "task": task_record(task), "seed": cfg.seed,
+        "episodes": r.record.count,
         "frames": r.frames, "gradient_steps": r.steps_done, "wall_seconds_this_session": wall,
         "frames_per_second": (r.frames - r.frames0) / wall,
         "gradient_steps_per_second": (r.steps_done - r.steps0) / wall, "resumes": r.resumes,

@@ -1,0 +1,81 @@
+"""Dealing a study's runs to processes and stacks (`navrl.multirun.schedule`), and training them side by side."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from navrl.multirun import plan_processes, train_in_processes
+from navrl.multirun.schedule import estimated_steps, stack_cost
+from navrl.multirun.trainer import observation_dim
+from navrl.train import SwimmerConfig
+
+SWIMMERS = ("flow_blind", "vorticity", "velocity")
+
+
+def study(seeds: int = 5, **overrides) -> list[SwimmerConfig]:
+    return [dataclasses.replace(SwimmerConfig(), sensors=s, seed=k, workers=0, **overrides)
+            for s in SWIMMERS for k in range(seeds)]
+
+
+def test_every_run_once_in_a_stack_of_one_observation_size():
+    runs = study()
+    for processes in (1, 2, 3):
+        plans = plan_processes(runs, processes)
+        placed = [c for plan in plans for stack in plan.stacks for c in stack]
+        assert sorted(placed, key=runs.index) == runs and len(placed) == len(runs)
+        for plan in plans:
+            for stack in plan.stacks:
+                assert len({observation_dim(c.sensors) for c in stack}) == 1
+        assert plans == plan_processes(runs, processes)  # deterministic
+
+
+def test_one_process_is_one_stack_per_observation_size():
+    (plan,) = plan_processes(study(), 1)
+    assert [sorted({c.sensors for c in st}) for st in plan.stacks] in (
+        [["flow_blind"], ["velocity", "vorticity"]], [["velocity", "vorticity"], ["flow_blind"]])
+
+
+def test_two_processes_balance_the_estimated_cost():
+    runs = study()
+    one = plan_processes(runs, 1)[0].estimated_seconds
+    plans = plan_processes(runs, 2)
+    costs = [p.estimated_seconds for p in plans]
+    assert len(plans) == 2 and max(costs) < 0.6 * one
+    assert max(costs) - min(costs) < 0.15 * max(costs)
+    assert costs == sorted(costs, reverse=True)
+    # the cost model: a max(s) + b sum(s); a frozen run stops costing b
+    a = stack_cost(runs[:1])
+    assert stack_cost(runs[:2]) < 2 * a and stack_cost([]) == 0.0
+    assert estimated_steps(runs[0]) == pytest.approx(20_000 * 51.0 / 2.0)
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="at least 1"):
+        plan_processes(study(1), 0)
+    assert plan_processes([], 2) == []
+
+
+TINY = dict(episodes=30, warmup_frames=600, batch_size=64, memory_size=4096, envs_per_worker=16, frames_per_batch=128,
+            eval_every=10**6, eval_episodes=16, final_eval_episodes=16, compile=False, progress=False)
+
+
+def test_two_processes_train_and_report(tmp_path):
+    runs = [dataclasses.replace(c, out_dir=str(tmp_path)) for c in study(1, **TINY)]
+    plans = plan_processes(runs, 2)
+    report = train_in_processes(plans)
+    assert len(report) == 2 and all(r["wall_seconds"] > 0 for r in report)
+    assert sorted(run for r in report for st in r["stacks"] for run in st["runs"]) == sorted(c.run_name for c in runs)
+    for c in runs:
+        summary = json.loads((tmp_path / c.run_name / "summary.json").read_text())
+        assert summary["episodes"] >= 30 and summary["task"]["name"] == "letter"
+
+
+def test_a_failing_process_is_named(tmp_path):
+    blocker = tmp_path / "not_a_dir"
+    blocker.write_text("a file where the runs' folder should be")
+    runs = [dataclasses.replace(c, out_dir=str(blocker)) for c in study(1, **TINY)]
+    with pytest.raises(RuntimeError, match="--resume"):
+        train_in_processes(plan_processes(runs, 2))
