@@ -13,6 +13,10 @@ Every run uses `SwimmerConfig()`'s defaults read at run time (B, memory, network
 2. end to end, a short budget (`--e2e-episodes` per run): `train(cfg)` for each config one after another versus
    `train_many(configs)`, wall time including start-up, compilation, warm-up collection and the final
    evaluation; transitions/s, episodes/s and gradient steps/s summed over runs.
+   With `--processes P` (default: 2 on a machine with 2 cores or more) also the same K runs as P stacks in P
+   processes side by side, one torch thread each (how `recipes/reproduce.py` trains the study): the learner rows
+   time every process's stack concurrently and sum their rates; the end-to-end rows train with
+   `navrl.multirun.train_in_processes`.
 3. variants of the stacked step at the largest K (and, with `--stacked-threads 2`, every K's stacked step with
    two torch threads: stacked runs collect in-process, so the second core is free while they learn): eager versus
    compiled, fused versus foreach Adam, the `torch.func.vmap` network versus hand-written `baddbmm` layers; and
@@ -39,7 +43,7 @@ import torch.nn.functional as F
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig
 from navrl.loss import VRACERLoss
-from navrl.multirun import MultiRunTrainer, StackedAdam, train_many
+from navrl.multirun import MultiRunTrainer, StackedAdam, plan_processes, train_in_processes, train_many
 from navrl.multirun import learner as learner_module
 from navrl.networks import make_actor_critic
 from navrl.refer import vracer_terms
@@ -134,7 +138,44 @@ def bench_learner(args, tmp: Path) -> dict:
     out["variants"] = bench_variants(args, stacks[max(args.ks)], max(args.ks))
     for st in stacks.values():
         st.close()
+    if args.processes > 1:  # after the in-process stacks are gone: each process has a core to itself
+        out["processes"] = {k: bench_learner_processes(args, tmp, k, sequential) for k in args.ks if k > 1}
     return out
+
+
+def _time_share(args, configs: list[SwimmerConfig], barrier, results) -> None:
+    """In a spawned process: warm one stack of `configs`, wait for the other processes, time its steps."""
+    torch.set_num_threads(args.threads)
+    st = stacked_learner(configs)
+    everyone = list(range(len(configs)))
+    for _ in range(args.warmup_steps + 20):
+        st.learner.step(everyone)
+    barrier.wait()
+    best = min(time_calls(lambda: st.learner.step(everyone), args.steps, args.warmup_steps)
+               for _ in range(args.rounds))
+    st.close()
+    results.put(len(configs) / best)
+
+
+def bench_learner_processes(args, tmp: Path, k: int, sequential: float) -> dict:
+    """K runs as `args.processes` stacks timed concurrently in as many processes (one torch thread each)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    shares = [list(range(k))[p :: args.processes] for p in range(args.processes)]
+    shares = [s for s in shares if s]
+    barrier, results = ctx.Barrier(len(shares)), ctx.Queue()
+    procs = [ctx.Process(target=_time_share, args=(args, [base_config(args, seed=s, out_dir=str(tmp / f"proc_k{k}_{i}"))
+                                                          for s in share], barrier, results))
+             for i, share in enumerate(shares)]
+    for pr in procs:
+        pr.start()
+    rates = [results.get() for _ in procs]
+    for pr in procs:
+        pr.join()
+    rate = sum(rates)
+    return {"processes": len(shares), "stack_sizes": [len(s) for s in shares], "gradient_steps_per_s": rate,
+            "per_process_steps_per_s": rates, "ratio_vs_sequential": rate / sequential}
 
 
 # ------------------------------------------------------------------------------------------------ 3. variants
@@ -205,6 +246,11 @@ def bench_end_to_end(args, tmp: Path) -> dict:
         t = time.perf_counter()
         stacked = train_many(cfgs(root / "stacked"))
         together = time.perf_counter() - t
+        in_processes = None
+        if args.processes > 1:
+            t = time.perf_counter()
+            train_in_processes(plan_processes(cfgs(root / "processes"), args.processes))
+            in_processes = time.perf_counter() - t
 
         def totals(summaries, wall):
             return {"wall_s": wall, "episodes": sum(s["episodes"] for s in summaries),
@@ -220,6 +266,9 @@ def bench_end_to_end(args, tmp: Path) -> dict:
                                       and a["episodes"] == b["episodes"]
                                       for a, b in zip(singles, stacked, strict=True)),
                   "stacked_phase_seconds": stacked[0].get("stacked_phase_seconds")}
+        if in_processes is not None:
+            out[k]["processes"] = {"processes": args.processes, "wall_s": in_processes,
+                                   "ratio_wall": sequential / in_processes}
         shutil.rmtree(root, ignore_errors=True)
     return out
 
@@ -238,6 +287,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--stacked-threads", type=int, default=0,
                    help="also time the stacked learner step with this many torch threads (0: skip)")
+    p.add_argument("--processes", type=int, default=min(2, os.cpu_count() or 1),
+                   help="also time the K runs as this many stacks in as many processes (1: skip)")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -278,6 +329,9 @@ def report(res: dict) -> None:
                    f"{v['ratio_vs_sequential_threads']:.2f}x") if "threads" in v else ""
         print(f"{k:>3} {v['ms_per_stacked_step']:>16.2f} {v['gradient_steps_per_s']:>14.0f} "
               f"{v['sequential_gradient_steps_per_s']:>11.0f} {v['ratio_vs_sequential']:>5.2f}x{threads}")
+    for k, v in lr.get("processes", {}).items():
+        print(f"{k:>3} runs as {v['processes']} stacks {v['stack_sizes']} in {v['processes']} processes: "
+              f"{v['gradient_steps_per_s']:.0f} steps/s (sum), {v['ratio_vs_sequential']:.2f}x sequential")
     if lr.get("variants"):
         print(f"\nstacked step variants at K = {max(int(k) for k in lr['stacked'])}:")
         for name, v in lr["variants"].items():
@@ -292,6 +346,9 @@ def report(res: dict) -> None:
                   f"{a['transitions_per_s']:>18.0f} {b['transitions_per_s']:>8.0f} {a['episodes_per_s']:>15.1f} "
                   f"{b['episodes_per_s']:>8.1f} {a['gradient_steps_per_s']:>17.0f} {b['gradient_steps_per_s']:>8.0f}"
                   f" {v['same_results']}")
+            if "processes" in v:
+                q = v["processes"]
+                print(f"    in {q['processes']} processes: {q['wall_s']:.1f} s wall, {q['ratio_wall']:.2f}x sequential")
         if res["defaults"]["compile"]:
             print("same: equal episode counts and final success rates; with compile=True (the default) stacked and "
                   "single runs agree to floating-point noise, not bit for bit, so False is expected")

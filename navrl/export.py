@@ -62,3 +62,58 @@ def env_for(payload: dict, num_swimmers: int, device: torch.device | str = "cpu"
     """The env a saved policy was trained for (same sensor set and task numbers)."""
     return CylinderNavigationEnv(num_swimmers, sensors=payload["sensors"], config=task_config(payload),
                                  device=device, **kwargs)
+
+
+def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | Path) -> dict[str, str]:
+    """What a study commits of its training runs, without their checkpoints (kept in ``runs/``, git-ignored):
+
+    * ``policies/<run>.pt``: each run's exported policy (kilobytes; says its task and sensors);
+    * ``run_summaries/<run>.json``: each run's summary (episodes, transitions, steps, wall time, evaluation);
+    * ``training_episodes.npz``: per run, every training episode's return, success and outcome code (the data of
+      figure (a), float32 / bool / int8);
+    * ``periodic_evaluations.csv``: per run, every periodic deterministic evaluation logged to TensorBoard
+      (``eval/success_rate`` at its training episode), for learning curves of the success rate.
+
+    Returns the written paths, relative to `dest`.
+    """
+    import csv
+    import shutil
+
+    import numpy as np
+
+    runs_dir, dest = Path(runs_dir), Path(dest)
+    (dest / "policies").mkdir(parents=True, exist_ok=True)
+    (dest / "run_summaries").mkdir(parents=True, exist_ok=True)
+    arrays, rows = {}, []
+    for name in run_names:
+        run = runs_dir / name
+        shutil.copyfile(run / "policy.pt", dest / "policies" / f"{name}.pt")
+        shutil.copyfile(run / "summary.json", dest / "run_summaries" / f"{name}.json")
+        record = load_checkpoint(run / "checkpoint.pt", kind="training")["record"]
+        for key, dtype in (("returns", np.float32), ("success", np.bool_), ("failure", np.int8)):
+            values = record[key]
+            values = torch.cat(values) if isinstance(values, list | tuple) else torch.as_tensor(values)
+            arrays[f"{name}/{key}"] = values.numpy().astype(dtype)
+        rows += [(name, step, value) for step, value in _tensorboard_scalars(runs_dir / "tensorboard" / name,
+                                                                            "eval/success_rate")]
+    np.savez_compressed(dest / "training_episodes.npz", **arrays)
+    with open(dest / "periodic_evaluations.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["run", "training_episode", "eval_success_rate"])
+        w.writerows((n, s, f"{v:.5f}") for n, s, v in rows)
+    return {"policies": "policies/", "run_summaries": "run_summaries/", "training_episodes": "training_episodes.npz",
+            "periodic_evaluations": "periodic_evaluations.csv"}
+
+
+def _tensorboard_scalars(log_dir: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of one scalar tag in a run's TensorBoard event files, by step (empty if none)."""
+    if not log_dir.exists():
+        return []
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(log_dir), size_guidance={"scalars": 0, "images": 1})
+    acc.Reload()
+    if tag not in acc.Tags().get("scalars", []):
+        return []
+    last = {e.step: e.value for e in acc.Scalars(tag)}  # a resumed run rewrites its purged steps: keep the last
+    return sorted(last.items())

@@ -17,9 +17,11 @@ every hyper-parameter is `SwimmerConfig()`'s default at run time, `--set NAME=VA
 `--naive-episodes` (12,500).
 
 Writes under `--out` (default `results/`): `summary.json` (everything, machine-readable), `runs.csv` (one row
-per run), `swimmers.csv` (mean +- std over seeds beside the letter's values), `figures/*.png` (also logged to
-TensorBoard under `<out>/runs/tensorboard/study`), and `runs/` (the training runs: checkpoints, policies,
-TensorBoard logs; large, git-ignored).
+per run), `swimmers.csv` (mean +- std over seeds beside the letter's and the published values), `figures/*.png`
+(also logged to TensorBoard under `<out>/runs/tensorboard/study`), `policies/`, `run_summaries/`,
+`training_episodes.npz` and `periodic_evaluations.csv` (what is committed of the runs:
+`navrl.export.export_run_outputs`), and `runs/` (the training runs: checkpoints, policies, TensorBoard logs;
+large, git-ignored).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ from envs.navigation import TASKS, CylinderNavigationEnv, NavigationConfig, task
 from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, _plt, draw_flow, plot_trajectories
 from navrl.checkpoint import load_checkpoint
 from navrl.evaluation import EvaluationResult, evaluate
-from navrl.export import load_policy
+from navrl.export import export_run_outputs, load_policy
 from navrl.figures import plot_heading_field
 from navrl.monitor import EpisodeRecord, ResumableTensorboardLogger
 from navrl.multirun import plan_processes, train_in_processes
@@ -502,7 +504,10 @@ def main(argv: list[str] | None = None) -> dict:
         logger.log_scalar(f"study/success_{name}", row["success_mean"], step=0)
     logger.experiment.flush()
 
-    # 4. the summary
+    # 4. what is committed of the runs (no checkpoints): policies, run summaries, training episodes, evaluations
+    outputs = export_run_outputs(runs_dir, [c.run_name for cfgs in configs.values() for c in cfgs], out)
+
+    # 5. the summary
     order = [n for n in ("naive", *SWIMMERS) if n in table]
     means = [table[n]["success_mean"] for n in order]
     summary = {
@@ -526,6 +531,7 @@ def main(argv: list[str] | None = None) -> dict:
                    "velocity_mean_at_least_95_percent": table.get("velocity", {}).get("success_mean", 0.0) >= 0.95},
         "wake_convection_speed": wake,
         "figures": {k: str(v.relative_to(out)) for k, v in paths.items()},
+        "outputs": outputs,
     }
     (out / "summary.json").write_text(json.dumps(finite(summary), indent=2, allow_nan=False))
     write_tables(out, run_rows, table)

@@ -62,6 +62,18 @@ def test_minimal_study_writes_every_output(tmp_path):
     assert float(rows["vorticity"]["letter_percent"]) == 47.2 and float(rows["naive"]["letter_percent"]) == 1.2
     with open(out / "runs.csv") as fh:
         assert len(list(csv.DictReader(fh))) == 6
+    # what is committed of the runs: policies (with their task), summaries, every training episode, evaluations
+    names = {r["run"] for r in data["runs"]}
+    assert {f.stem for f in (out / "policies").glob("*.pt")} == names
+    assert {f.stem for f in (out / "run_summaries").glob("*.json")} == names
+    episodes = np.load(out / "training_episodes.npz")
+    for r in data["runs"]:
+        assert episodes[f"{r['run']}/returns"].shape == (r["training_episodes"],)
+        assert reproduce.load_policy(out / "policies" / f"{r['run']}.pt")[1]["task_name"] == "letter"
+    with open(out / "periodic_evaluations.csv") as fh:
+        evals = list(csv.DictReader(fh))
+    assert {e["run"] for e in evals} == names and all(0 <= float(e["eval_success_rate"]) <= 1 for e in evals)
+    assert data["study"]["task"]["name"] == "letter" and set(data["versus_published"]) == set(data["swimmers"])
     # every figure, as PNG and in TensorBoard
     for name in reproduce.FIGURES:
         assert_real_figure(out / "figures" / f"{name}.png")

@@ -6,7 +6,9 @@ import dataclasses
 import json
 
 import pytest
+import torch
 
+from navrl.checkpoint import load_checkpoint
 from navrl.multirun import plan_processes, train_in_processes
 from navrl.multirun.schedule import estimated_steps, stack_cost
 from navrl.multirun.trainer import observation_dim
@@ -62,15 +64,23 @@ TINY = dict(episodes=30, warmup_frames=600, batch_size=64, memory_size=4096, env
             eval_every=10**6, eval_episodes=16, final_eval_episodes=16, compile=False, progress=False)
 
 
-def test_two_processes_train_and_report(tmp_path):
-    runs = [dataclasses.replace(c, out_dir=str(tmp_path)) for c in study(1, **TINY)]
-    plans = plan_processes(runs, 2)
-    report = train_in_processes(plans)
-    assert len(report) == 2 and all(r["wall_seconds"] > 0 for r in report)
-    assert sorted(run for r in report for st in r["stacks"] for run in st["runs"]) == sorted(c.run_name for c in runs)
-    for c in runs:
-        summary = json.loads((tmp_path / c.run_name / "summary.json").read_text())
-        assert summary["episodes"] >= 30 and summary["task"]["name"] == "letter"
+def test_two_processes_train_report_and_repeat_exactly(tmp_path):
+    """Side-by-side processes give every run its summary, and the same plan run again gives the same runs bit for
+    bit (collection is in-process and each process's stacks are fixed by the plan)."""
+    returns = []
+    for attempt in ("first", "again"):
+        runs = [dataclasses.replace(c, out_dir=str(tmp_path / attempt)) for c in study(1, **TINY)]
+        report = train_in_processes(plan_processes(runs, 2))
+        assert len(report) == 2 and all(r["wall_seconds"] > 0 for r in report)
+        assert sorted(run for r in report for st in r["stacks"] for run in st["runs"]) == \
+            sorted(c.run_name for c in runs)
+        for c in runs:
+            summary = json.loads((tmp_path / attempt / c.run_name / "summary.json").read_text())
+            assert summary["episodes"] >= 30 and summary["task"]["name"] == "letter"
+        returns.append({c.run_name: load_checkpoint(tmp_path / attempt / c.run_name / "checkpoint.pt",
+                                                    kind="training")["record"]["returns"] for c in runs})
+    for name, first in returns[0].items():
+        assert torch.equal(first, returns[1][name]), name
 
 
 def test_a_failing_process_is_named(tmp_path):

@@ -6,6 +6,7 @@ start phase in [0, T_shed)); T_opt from the solve; the oracle rolled out through
 bounds the true optimum from above and so checks the solver's T.
 
     python -m navrl.planning.evaluate --targets 4 --episodes 100 --seed 0 --cache runs/planner_cache
+    python -m navrl.planning.evaluate --task published      # end constraint D/6 (the published version's)
 """
 
 from __future__ import annotations
@@ -94,7 +95,7 @@ def evaluate_oracle(
         oracle = OracleHeading(plans, flow, **kw)
         t0 = time.perf_counter()
         res = euler_rollout(oracle.heading, flow, start, target, phase, dt=ENV_DT, speed=SWIM_SPEED,
-                            max_steps=ENV_MAX_STEPS, obstacles=(CYLINDER,))
+                            max_steps=ENV_MAX_STEPS, obstacles=(CYLINDER,), target_radius=plans[0].target.radius)
         trip = res.trip_time.cpu()
         ok = res.success.cpu() & finite
         status = res.status.cpu()[finite]
@@ -141,9 +142,12 @@ def discrete_crosscheck(
     for m in range(n_phases):
         sel = ns == m
         t_dp[sel] = dp.value(start[sel, 0], start[sel, 1], m).double()
-    roll = euler_rollout(dp.policy, flow, start, tgt, phase, max_steps=n_steps - n_phases, obstacles=(CYLINDER,))
+    radius = plan.target.radius
+    roll = euler_rollout(dp.policy, flow, start, tgt, phase, max_steps=n_steps - n_phases, obstacles=(CYLINDER,),
+                         target_radius=radius)
     oracle = OracleHeading([plan], flow, **(oracle_kwargs or VARIANTS["lookahead+capture"]))
-    orc = euler_rollout(oracle.heading, flow, start, tgt, phase, max_steps=ENV_MAX_STEPS, obstacles=(CYLINDER,))
+    orc = euler_rollout(oracle.heading, flow, start, tgt, phase, max_steps=ENV_MAX_STEPS, obstacles=(CYLINDER,),
+                        target_radius=radius)
     t_hj = plan.value(start[:, 0], start[:, 1], phase).double()
     t_path = extract_path(plan, flow, start, phase, dt=0.02, max_time=plan.max_trip, obstacles=(CYLINDER,))
     t_path = t_path["arrival"].cpu()
@@ -217,18 +221,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the cores are shared)")
     ap.add_argument("--cache", type=Path, default=None, help="directory to keep solves in between runs")
     ap.add_argument("--dataset", type=Path, default=None, help="flow dataset (default: the packaged wake)")
+    ap.add_argument("--task", choices=("letter", "published"), default="letter",
+                    help="task preset: its success radius is the planner's end constraint (letter D/12, published D/6)")
     ap.add_argument("--dp", type=int, default=0, metavar="STEPS",
                     help="also the discrete-DP cross-check for every target, on a chain of STEPS env steps")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     from envs import FlowField
+    from envs.navigation import task_preset
 
+    task = task_preset(args.task)
     flow = FlowField.load(args.dataset, channels=("u", "v"))
     eps = sample_episodes(args.targets, args.episodes, flow.period, args.seed)
     t0 = time.perf_counter()
     plans = solve_targets(flow, eps["targets"], args.cache, spacing=args.spacing, order=args.order,
-                          compile=not args.no_compile)
+                          compile=not args.no_compile, target_radius=task.success_radius)
+    print(f"task {args.task}: end constraint within {task.success_radius:.4g} D of the target")
     print(f"solved {len(plans)} targets in {time.perf_counter() - t0:.1f} s "
           f"(steps per solve: {[p.info.get('steps') for p in plans]})")
     res = evaluate_oracle(flow, plans, eps, paths=not args.no_paths)

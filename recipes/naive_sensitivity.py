@@ -1,0 +1,89 @@
+"""Naive success under every way of judging arrival: radius, end of step vs along the step, time limit, area.
+
+    python recipes/naive_sensitivity.py                                   # 12,500 episodes per row, ~3 min
+    python recipes/naive_sensitivity.py --episodes 2500 --out /tmp/naive  # quicker
+
+Evaluation only (no training): the naive heading atan2(Δy, Δx) on the common evaluation episodes, once per task
+variant (`navrl.sensitivity`).  Writes `<out>/naive_sensitivity.json`, `.csv` and `.png` and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from envs.navigation.render import _plt
+from navrl.sensitivity import naive_sensitivity, sensitivity_variants
+from navrl.train import EVAL_SEED
+
+#: the published naive success (percent, mean ± std) and the letter's
+PUBLISHED, LETTER = (1.3, 0.4), 1.2
+
+
+def plot(rows: list[dict]):
+    """One horizontal bar per row, grouped by factor, with the letter's and the published value marked."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8.4, 0.34 * len(rows) + 1.4))
+    factors = list(dict.fromkeys(r["factor"] for r in rows))
+    colors = dict(zip(factors, ("#4a90c2", "#66a61e", "#e6ab02", "#7570b3"), strict=False))
+    ys = range(len(rows))[::-1]
+    for y, r in zip(ys, rows, strict=True):
+        ax.barh(y, 100 * r["success_rate"], color=colors[r["factor"]])
+        ax.annotate(f"{100 * r['success_rate']:.2f} %", (100 * r["success_rate"], y), xytext=(3, 0),
+                    textcoords="offset points", va="center", fontsize=7)
+    ax.axvspan(PUBLISHED[0] - PUBLISHED[1], PUBLISHED[0] + PUBLISHED[1], color="#d95f02", alpha=0.18,
+               label=f"published {PUBLISHED[0]} ± {PUBLISHED[1]} %")
+    ax.axvline(LETTER, color="k", ls="--", lw=0.8, label=f"letter {LETTER} %")
+    ax.set_yticks(list(ys), [f"{r['factor']}: {r['label']}" for r in rows], fontsize=7)
+    ax.set_xlabel("naive success (%)")
+    ax.set_title(f"naive heading, {rows[0]['episodes']:,} episodes per row (same episodes in every row)", fontsize=9)
+    ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=12_500, help="episodes per row (default %(default)s)")
+    p.add_argument("--seed", type=int, default=EVAL_SEED, help="evaluation seed (default: the common one)")
+    p.add_argument("--out", type=Path, default=Path("results/naive_sensitivity"), help="output folder")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes must be positive")
+    torch.set_num_threads(args.threads)
+    t = time.perf_counter()
+    rows = naive_sensitivity(args.episodes, args.seed, variants=sensitivity_variants(), progress=not args.no_progress)
+    wall = time.perf_counter() - t
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "naive_sensitivity.json").write_text(json.dumps(
+        {"episodes_per_row": args.episodes, "seed": args.seed, "wall_seconds": wall, "rows": rows,
+         "command": ["recipes/naive_sensitivity.py", *(sys.argv[1:] if argv is None else argv)]}, indent=2))
+    with open(args.out / "naive_sensitivity.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["factor", "variant", "success_percent", "successes", "episodes", "exit_percent",
+                    "collision_percent", "timeout_percent"])
+        for r in rows:
+            o = r["outcomes"]
+            w.writerow([r["factor"], r["label"], f"{100 * r['success_rate']:.3f}", r["successes"], r["episodes"],
+                        f"{100 * o['exit']:.2f}", f"{100 * o['collision']:.2f}", f"{100 * o['timeout']:.2f}"])
+    fig = plot(rows)
+    fig.savefig(args.out / "naive_sensitivity.png", dpi=110)
+    print(f"\n{'factor':18s} {'variant':58s} {'success':>9s} {'timeout':>8s}")
+    for r in rows:
+        timeout = 100 * r["outcomes"]["timeout"]
+        print(f"{r['factor']:18s} {r['label']:58s} {100 * r['success_rate']:8.2f}% {timeout:7.2f}%")
+    print(f"published {PUBLISHED[0]} ± {PUBLISHED[1]} %, letter {LETTER} %; {wall:.0f} s; wrote {args.out}/")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
