@@ -94,7 +94,7 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
             values = record[key]
             values = torch.cat(values) if isinstance(values, list | tuple) else torch.as_tensor(values)
             arrays[f"{name}/{key}"] = values.numpy().astype(dtype)
-        rows += [(name, step, value) for step, value in _tensorboard_scalars(runs_dir / "tensorboard" / name,
+        rows += [(name, step, value) for step, value in tensorboard_scalars(runs_dir / "tensorboard" / name,
                                                                             "eval/success_rate")]
     np.savez_compressed(dest / "training_episodes.npz", **arrays)
     with open(dest / "periodic_evaluations.csv", "w", newline="") as fh:
@@ -105,7 +105,7 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
             "periodic_evaluations": "periodic_evaluations.csv"}
 
 
-def _tensorboard_scalars(log_dir: Path, tag: str) -> list[tuple[int, float]]:
+def tensorboard_scalars(log_dir: Path, tag: str) -> list[tuple[int, float]]:
     """(step, value) of one scalar tag in a run's TensorBoard event files, by step (empty if none)."""
     if not log_dir.exists():
         return []

@@ -45,7 +45,7 @@ from envs.navigation import TASKS, CylinderNavigationEnv, NavigationConfig, task
 from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, _plt, draw_flow, plot_trajectories
 from navrl.checkpoint import load_checkpoint
 from navrl.evaluation import EvaluationResult, evaluate
-from navrl.export import export_run_outputs, load_policy
+from navrl.export import export_run_outputs, load_policy, tensorboard_scalars
 from navrl.figures import plot_heading_field
 from navrl.monitor import EpisodeRecord, ResumableTensorboardLogger
 from navrl.multirun import plan_processes, train_in_processes
@@ -62,7 +62,7 @@ LABELS = {"naive": "naive", "flow_blind": "flow-blind", "vorticity": "vorticity"
 #: --quick: a smoke-sized study (2 seeds, short training, smaller evaluations) that still writes every output
 QUICK = {"seeds": 2, "episodes": 1200, "eval_episodes": 1000, "naive_episodes": 5000,
          "set": {"warmup_frames": 4096, "eval_every": 400, "eval_episodes": 200, "final_eval_episodes": 200}}
-FIGURES = ("training_curves", "success_rates", "trajectories", "heading_fields", "wake_frame")
+FIGURES = ("training_curves", "success_rates", "trajectories", "heading_fields", "wake_frame", "evaluation_curves")
 
 
 # ---------------------------------------------------------------------------------------------------- command line
@@ -268,6 +268,30 @@ def fig_training_curves(records: dict[str, list[tuple[int, torch.Tensor]]]):
     axes[0][0].set_ylabel("cumulative reward per episode")
     fig.suptitle("points: each training episode; lines: 201-episode moving average", fontsize=9, y=0.99)
     axes[0][-1].legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def fig_evaluation_curves(curves: dict[str, list[tuple[int, list[tuple[int, float]]]]], final: dict[str, dict]):
+    """(f) the periodic deterministic evaluation's success rate against training episodes, every seed, with the
+    published mean ± std as a band: is a swimmer still improving at the end of its budget?"""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(curves), figsize=(5.2 * len(curves), 3.6), squeeze=False, sharey=True)
+    colors = plt.get_cmap("tab10").colors
+    for ax, (swimmer, runs) in zip(axes[0], curves.items(), strict=True):
+        mean, std = PUBLISHED[swimmer]
+        ax.axhspan(mean - std, mean + std, color="#d95f02", alpha=0.15, label=f"published {mean:g} ± {std:g} %")
+        for i, (seed, points) in enumerate(runs):
+            if points:
+                steps, values = zip(*points, strict=True)
+                ax.plot(steps, [100 * v for v in values], "o-", ms=3, lw=1.1, color=colors[i % 10],
+                        label=f"seed {seed}")
+        ax.axhline(100 * final[swimmer]["success_mean"], color="k", ls="--", lw=0.9, label="ours, final mean")
+        ax.set_title(f"{LABELS[swimmer]} swimmer")
+        ax.set_xlabel("training episode")
+        ax.set_ylim(0, 101)
+    axes[0][0].set_ylabel("periodic evaluation success (%)")
+    axes[0][-1].legend(loc="lower right", fontsize=7)
     fig.tight_layout()
     return fig
 
@@ -500,6 +524,10 @@ def main(argv: list[str] | None = None) -> dict:
     path = pick_wake_path(representative[wake_swimmer][0], policies[wake_swimmer][0], wake_swimmer, task)
     paths["wake_frame"] = save_figure(fig_wake_frame(path, flow, task, wake["speed"]),
                                           fig_dir / "wake_frame.png", logger, "wake_frame")
+    curves = {swimmer: [(cfg.seed, tensorboard_scalars(runs_dir / "tensorboard" / cfg.run_name, "eval/success_rate"))
+                        for cfg in cfgs] for swimmer, cfgs in configs.items()}
+    paths["evaluation_curves"] = save_figure(fig_evaluation_curves(curves, table), fig_dir / "evaluation_curves.png",
+                                             logger, "evaluation_curves")
     for name, row in table.items():
         logger.log_scalar(f"study/success_{name}", row["success_mean"], step=0)
     logger.experiment.flush()
