@@ -1,6 +1,6 @@
 """Naive success under every way of judging arrival: radius, end of step vs along the step, time limit, area.
 
-    python recipes/naive_sensitivity.py                                   # 12,500 episodes per row, ~3 min
+    python recipes/naive_sensitivity.py                                   # 12,500 episodes per row, ~30 s
     python recipes/naive_sensitivity.py --episodes 2500 --out /tmp/naive  # quicker
 
 Evaluation only (no training): the naive heading atan2(Δy, Δx) on the common evaluation episodes, once per task
@@ -40,7 +40,7 @@ def plot(rows: list[dict]):
     ax.axvspan(PUBLISHED[0] - PUBLISHED[1], PUBLISHED[0] + PUBLISHED[1], color="#d95f02", alpha=0.18,
                label=f"published {PUBLISHED[0]} ± {PUBLISHED[1]} %")
     ax.axvline(LETTER, color="k", ls="--", lw=0.8, label=f"letter {LETTER} %")
-    ax.set_yticks(list(ys), [f"{r['factor']}: {r['label']}" for r in rows], fontsize=7)
+    ax.set_yticks(list(ys), [f"{r['factor']}: {r['label'].split(':')[0]}" for r in rows], fontsize=7)  # bounds: CSV
     ax.set_xlabel("naive success (%)")
     ax.set_title(f"naive heading, {rows[0]['episodes']:,} episodes per row (same episodes in every row)", fontsize=9)
     ax.legend(loc="lower right", fontsize=7)
