@@ -83,6 +83,16 @@ def test_two_processes_train_report_and_repeat_exactly(tmp_path):
         assert torch.equal(first, returns[1][name]), name
 
 
+def test_one_process_trains_here(tmp_path):
+    """With one plan nothing is spawned: the stacks train in this process, one after another."""
+    runs = [dataclasses.replace(c, out_dir=str(tmp_path)) for c in study(1, **TINY)
+            if c.sensors != "velocity"]
+    (report,) = train_in_processes(plan_processes(runs, 1))
+    assert [st["runs"] for st in report["stacks"]] in (
+        [["flow_blind_seed0"], ["vorticity_seed0"]], [["vorticity_seed0"], ["flow_blind_seed0"]])
+    assert all((tmp_path / c.run_name / "policy.pt").exists() for c in runs)
+
+
 def test_a_failing_process_is_named(tmp_path):
     blocker = tmp_path / "not_a_dir"
     blocker.write_text("a file where the runs' folder should be")

@@ -109,15 +109,20 @@ def plan_processes(configs: Sequence[SwimmerConfig], processes: int, max_plans: 
     return sorted(plans, key=lambda p: -p.estimated_seconds)
 
 
+def _train_plan(plan: ProcessPlan, position: int = 0) -> list[dict]:
+    """Train one process's stacks in turn; returns each stack's runs and wall time."""
+    walls = []
+    for stack in plan.stacks:
+        t = time.perf_counter()
+        train_many(stack, position=position)
+        walls.append({"runs": [c.run_name for c in stack], "wall_seconds": time.perf_counter() - t})
+    return walls
+
+
 def _worker(plan: ProcessPlan, position: int, results) -> None:
-    """Train one process's stacks in turn; report each stack's wall time (or the error) to the parent."""
+    """A spawned process: `_train_plan`, reporting its stacks' wall times (or the error) to the parent."""
     try:
-        walls = []
-        for stack in plan.stacks:
-            t = time.perf_counter()
-            train_many(stack, position=position)
-            walls.append({"runs": [c.run_name for c in stack], "wall_seconds": time.perf_counter() - t})
-        results.put((position, {"stacks": walls}))
+        results.put((position, {"stacks": _train_plan(plan, position)}))
     except BaseException as err:  # noqa: BLE001 - the parent reports it with the run names
         results.put((position, {"error": f"{type(err).__name__}: {err}", "traceback": traceback.format_exc()}))
         raise
@@ -131,12 +136,9 @@ def train_in_processes(plans: Sequence[ProcessPlan]) -> list[dict]:
         out = []
         for plan in plans:
             t = time.perf_counter()
-            walls = []
-            for stack in plan.stacks:
-                s = time.perf_counter()
-                train_many(stack)
-                walls.append({"runs": [c.run_name for c in stack], "wall_seconds": time.perf_counter() - s})
-            out.append({"plan": plan.describe(), "stacks": walls, "wall_seconds": time.perf_counter() - t})
+            walls = _train_plan(plan)
+            out.append({"plan": plan.describe(), "estimated_seconds": plan.estimated_seconds, "stacks": walls,
+                        "wall_seconds": time.perf_counter() - t})
         return out
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
