@@ -6,13 +6,12 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name
+from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name, task_numbers, task_preset
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .networks import ActorCriticNet, make_actor_critic
@@ -24,7 +23,7 @@ def policy_payload(net: ActorCriticNet, net_kwargs: dict, sensors: str, config: 
         "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
         "net_kwargs": {"obs_dim": net.obs_dim, "action_dim": net.action_dim, **net_kwargs},
         "sensors": sensors,
-        "task": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()},
+        "task": task_numbers(config),
         "task_name": task_name(config),  # "letter", "published" or "custom": which task the policy learned
     }
 
@@ -58,10 +57,11 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> tuple[T
     return ac.policy, payload
 
 
-def env_for(payload: dict, num_swimmers: int, device: torch.device | str = "cpu", **kwargs) -> CylinderNavigationEnv:
-    """The env a saved policy was trained for (same sensor set and task numbers)."""
-    return CylinderNavigationEnv(num_swimmers, sensors=payload["sensors"], config=task_config(payload),
-                                 device=device, **kwargs)
+def env_for(payload: dict, num_swimmers: int, device: torch.device | str = "cpu", task: str | None = None,
+            **kwargs) -> CylinderNavigationEnv:
+    """The env a saved policy was trained for (same sensor set and task numbers), or on the named `task` preset."""
+    config = task_preset(task) if task else task_config(payload)
+    return CylinderNavigationEnv(num_swimmers, sensors=payload["sensors"], config=config, device=device, **kwargs)
 
 
 def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | Path) -> dict[str, str]:
@@ -91,9 +91,7 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
         shutil.copyfile(run / "summary.json", dest / "run_summaries" / f"{name}.json")
         record = load_checkpoint(run / "checkpoint.pt", kind="training")["record"]
         for key, dtype in (("returns", np.float32), ("success", np.bool_), ("failure", np.int8)):
-            values = record[key]
-            values = torch.cat(values) if isinstance(values, list | tuple) else torch.as_tensor(values)
-            arrays[f"{name}/{key}"] = values.numpy().astype(dtype)
+            arrays[f"{name}/{key}"] = record[key].numpy().astype(dtype)  # EpisodeRecord.state_dict: one tensor
         rows += [(name, step, value) for step, value in tensorboard_scalars(runs_dir / "tensorboard" / name,
                                                                             "eval/success_rate")]
     np.savez_compressed(dest / "training_episodes.npz", **arrays)

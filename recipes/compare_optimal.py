@@ -23,11 +23,11 @@ from pathlib import Path
 
 import torch
 
-from envs.navigation import TASKS, CylinderNavigationEnv, task_preset, task_record
+from envs.navigation import TASKS, task_record
 from envs.navigation.render import _plt, draw_flow
 from navrl.checkpoint import CheckpointError
 from navrl.evaluation import evaluate
-from navrl.export import load_policy, task_config
+from navrl.export import env_for, load_policy
 from navrl.planning import CYLINDER, extract_path, oracle_policy, sample_episodes
 from navrl.planning.evaluate import solve_targets, t_opt
 
@@ -93,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
 
     per_target = math.ceil(args.episodes / args.targets)
     n = per_target * args.targets
-    task = task_preset(args.task) if args.task else task_config(payload)
-    env = CylinderNavigationEnv(min(n, 2500), sensors=payload["sensors"], config=task, device=args.device)
+    env = env_for(payload, min(n, 2500), device=args.device, task=args.task)
+    task = env.config
     flow = env.flow
     eps = sample_episodes(args.targets, per_target, flow.shedding_period, args.seed)
     start = time.perf_counter()

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import torch
 
-from envs.navigation import TASKS, CylinderNavigationEnv, sensor_set_names, task_preset, task_record
+from envs.navigation import TASKS, CylinderNavigationEnv, sensor_set_names, task_record
 from navrl.checkpoint import CheckpointError
 from navrl.evaluation import evaluate
-from navrl.export import load_policy, task_config
+from navrl.export import env_for, load_policy
 from navrl.figures import plot_evaluation
 from navrl.policies import naive_policy
 
@@ -64,8 +64,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         name = f"{payload['sensors']} ({args.checkpoint})"
-        task = task_preset(args.task) if args.task else task_config(payload)
-        env = CylinderNavigationEnv(batch, sensors=payload["sensors"], config=task, device=args.device)
+        env = env_for(payload, batch, device=args.device, task=args.task)
 
     start = time.perf_counter()
     result = evaluate(env, policy, args.episodes, seed=args.seed, progress=True)

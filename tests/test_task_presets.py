@@ -18,7 +18,7 @@ from envs.navigation import (
     task_preset,
     task_record,
 )
-from navrl.export import export_policy, load_policy, task_config
+from navrl.export import env_for, export_policy, load_policy, task_config
 from navrl.networks import make_actor_critic
 from navrl.train import SwimmerConfig, check_resumed_task, parse_args
 
@@ -97,6 +97,8 @@ def test_policy_files_and_configs_say_their_task(tmp_path):
     path = export_policy(tmp_path / "p.pt", ac.net, {}, "flow_blind", task_preset("published"))
     _, payload = load_policy(path)
     assert payload["task_name"] == "published" and task_config(payload) == TASKS["published"]
+    assert env_for(payload, 2).config == TASKS["published"]  # the policy's own task unless another is named
+    assert env_for(payload, 2, task="letter").config == TASKS["letter"]
     cfg = parse_args(SwimmerConfig(), ["--task", "published"])
     assert cfg.task == "published"
     with pytest.raises(SystemExit):

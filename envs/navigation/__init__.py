@@ -1,6 +1,6 @@
 """The navigation task: point swimmers crossing the cylinder wake, as TorchRL and gymnasium environments."""
 
-from .config import ARRIVAL_RULES, TASKS, NavigationConfig, task_name, task_preset, task_record
+from .config import ARRIVAL_RULES, TASKS, NavigationConfig, task_name, task_numbers, task_preset, task_record
 from .env import INFO_KEYS, CylinderNavigationEnv
 from .gym_env import CylinderWakeEnv
 from .sensors import FlowProbe, RelativePosition, Sensor, SensorReading, register_sensor_set, sensor_set_names
@@ -10,6 +10,7 @@ __all__ = [
     "ARRIVAL_RULES",
     "TASKS",
     "task_name",
+    "task_numbers",
     "task_preset",
     "task_record",
     "COLLISION",

@@ -79,8 +79,6 @@ TASKS: dict[str, NavigationConfig] = {
 
 def task_preset(name: str, **overrides) -> NavigationConfig:
     """The named task (`TASKS`), optionally with some numbers changed (then `task_name` says ``"custom"``)."""
-    if isinstance(name, NavigationConfig):
-        return replace(name, **overrides) if overrides else name
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}: choose one of {', '.join(TASKS)}")
     return replace(TASKS[name], **overrides) if overrides else TASKS[name]
@@ -94,10 +92,15 @@ def task_name(config: NavigationConfig) -> str:
     return "custom"
 
 
+def task_numbers(config: NavigationConfig) -> dict:
+    """Every number of the task as plain JSON values (tuples as lists): `NavigationConfig(**...)` inverts it once
+    the lists are tuples again."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()}
+
+
 def task_record(config: NavigationConfig) -> dict:
-    """What a summary, checkpoint or policy file stores about its task: the preset's name and every number."""
-    numbers = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()}
-    return {"name": task_name(config), **numbers}
+    """What a summary stores about its task: the preset's name and every number."""
+    return {"name": task_name(config), **task_numbers(config)}
 
 
 def resolve_task(config: NavigationConfig | None, task: str | None, overrides: dict | None = None) -> NavigationConfig:
