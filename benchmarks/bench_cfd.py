@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from envs.cfd.solver import CylinderConfig, CylinderFlowSolver
+from envs.flow.cfd.solver import CylinderConfig, CylinderFlowSolver
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""K stacked runs (`navrl.multirun`) versus the same K runs one after another, on this machine's CPU.
+"""K stacked runs (`navrl.experiment.stacked_runs`) versus the same K runs one after another, on this machine's CPU.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_multirun.py                       # K = 1, 2, 5, 15
     OMP_NUM_THREADS=1 python benchmarks/bench_multirun.py --ks 1 5 --e2e-episodes 0   # learner only
@@ -16,7 +16,7 @@ Every run uses `SwimmerConfig()`'s defaults read at run time (B, memory, network
    With `--processes P` (default: 2 on a machine with 2 cores or more) also the same K runs as P stacks in P
    processes side by side, one torch thread each (how `recipes/reproduce.py` trains the study): the learner rows
    time every process's stack concurrently and sum their rates; the end-to-end rows train with
-   `navrl.multirun.train_in_processes`.
+   `navrl.experiment.schedule.train_in_processes`.
 3. variants of the stacked step at the largest K (and, with `--stacked-threads 2`, every K's stacked step with
    two torch threads: stacked runs collect in-process, so the second core is free while they learn): eager versus
    compiled, fused versus foreach Adam, the `torch.func.vmap` network versus hand-written `baddbmm` layers; and
@@ -42,14 +42,18 @@ import torch
 import torch.nn.functional as F
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig
-from navrl.loss import VRACERLoss
-from navrl.multirun import MultiRunTrainer, StackedAdam, plan_processes, train_in_processes, train_many
-from navrl.multirun import learner as learner_module
-from navrl.networks import make_actor_critic
-from navrl.refer import vracer_terms
-from navrl.replay import ReFERReplayBuffer
-from navrl.train import SwimmerConfig, make_collector, train
-from navrl.training import VRACERTrainer
+from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.factories import make_collector
+from navrl.experiment.schedule import plan_processes, train_in_processes
+from navrl.experiment.single_run import train
+from navrl.experiment.stacked_runs import MultiRunTrainer, train_many
+from navrl.vracer import stacked_learner as learner_module
+from navrl.vracer.learner import VRACERTrainer
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import make_actor_critic
+from navrl.vracer.refer import vracer_terms
+from navrl.vracer.replay import ReFERReplayBuffer
+from navrl.vracer.stacked_adam import StackedAdam
 
 
 def base_config(args, **overrides) -> SwimmerConfig:

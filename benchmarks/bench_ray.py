@@ -7,7 +7,7 @@ Why these numbers: with V-RACER the learner consumes F transitions per gradient 
 as soon as its collectors deliver more than F x (gradient steps/s); the README's scaling paragraph reasons from
 exactly these three measurements.
 
-Each collection row is the recipe's own collector (`navrl.train.make_collector`, the default `SwimmerConfig`:
+Each collection row is the recipe's own collector (`navrl.experiment.config.make_collector`, the default `SwimmerConfig`:
 64 swimmers per worker, 256 transitions per batch) with the recipe's weight push after every batch, but no
 learner: transitions/s counts what reaches the driver over `--seconds` after a warm-up of a few batches
 (start-up of processes, actors and Ray itself excluded).  "sync ms" is the driver-side wall time of one
@@ -28,12 +28,13 @@ import time
 import torch
 
 from envs.navigation import CylinderNavigationEnv
-from navrl.distributed import ray_runtime, require_ray
-from navrl.loss import VRACERLoss
-from navrl.networks import make_actor_critic
-from navrl.replay import ReFERReplayBuffer
-from navrl.train import SwimmerConfig, make_collector
-from navrl.training import VRACERTrainer
+from navrl.backends.ray import ray_runtime, require_ray
+from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.factories import make_collector
+from navrl.vracer.learner import VRACERTrainer
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer
 
 WARMUP_BATCHES = 4
 

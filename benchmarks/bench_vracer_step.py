@@ -22,11 +22,11 @@ import time
 import torch
 from tensordict import TensorDict
 
-from navrl.loss import VRACERLoss
-from navrl.networks import make_actor_critic
-from navrl.replay import ReFERReplayBuffer
-from navrl.retrace import retrace_targets
-from navrl.training import VRACERTrainer
+from navrl.vracer.learner import VRACERTrainer
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer
+from navrl.vracer.retrace import retrace_targets
 
 
 def synthetic_batch(n_envs: int, steps: int, episode_steps: int, obs_dim: int, action_dim: int, seed: int):

@@ -1,8 +1,9 @@
-"""The flow side of navrl: CFD solver (`envs.cfd`), flow datasets and sampling (`envs.flow_field`)."""
+"""The environment side of navrl: the flow (`envs.flow`: solver, stored snapshots, sampling) and the navigation
+task (`envs.navigation`: swimmers, sensors, TorchRL and gymnasium envs)."""
 
 import gymnasium as _gym
 
-from .flow_field import FlowField, FlowFieldError, default_dataset_path
+from .flow import FlowField, FlowFieldError, default_dataset_path
 
 # `import envs` makes the single-swimmer gymnasium env available without importing TorchRL
 if "navrl/CylinderWake-v0" not in _gym.registry:

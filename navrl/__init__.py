@@ -1,16 +1,30 @@
 """navrl: learn to steer a fixed-speed swimmer through an unsteady cylinder wake with V-RACER and ReF-ER.
 
-The TorchRL pieces (usable on any env with a continuous action): `make_actor_critic`, `ReFERReplayBuffer`,
-`VRACERLoss`, `VRACERTrainer`. The navigation side: `navrl.train` (recipes), `navrl.evaluation`,
-`navrl.policies`, `navrl.export`, `navrl.planning`.
+* `navrl.vracer` — the algorithm as TorchRL components (network, ReF-ER memory, loss, learner; stacked runs);
+* `navrl.experiment` — navigation experiments: config, factories, a run's lifecycle, single and stacked training,
+  evaluation, export, figures, the study;
+* `navrl.planning` — the time-optimal (Hamilton-Jacobi) yardstick;
+* `navrl.backends` — Ray collectors and sweeps.
+
+The algorithm's pieces are re-exported here: ``from navrl import ReFERReplayBuffer, VRACERLoss``.
 """
 
-from .distributions import RedrawnNormal
-from .episode_storage import EpisodeStorage
-from .loss import VRACERLoss
-from .networks import ActorCritic, ActorCriticNet, ObservationNormalizer, make_actor_critic
-from .replay import DistinctUniformSampler, EpisodeWriter, ReFERKeys, ReFERReplayBuffer, sample_distinct
-from .training import VRACERTrainer, evaluate_policy
+from .vracer import (
+    ActorCritic,
+    ActorCriticNet,
+    DistinctUniformSampler,
+    EpisodeStorage,
+    EpisodeWriter,
+    ObservationNormalizer,
+    RedrawnNormal,
+    ReFERKeys,
+    ReFERReplayBuffer,
+    VRACERLoss,
+    VRACERTrainer,
+    evaluate_policy,
+    make_actor_critic,
+    sample_distinct,
+)
 
 __version__ = "0.1.0"
 

@@ -25,9 +25,9 @@ import torch
 
 from envs.navigation import TASKS, task_record
 from envs.navigation.render import _plt, draw_flow
-from navrl.checkpoint import CheckpointError
-from navrl.evaluation import evaluate
-from navrl.export import env_for, load_policy
+from navrl.experiment.checkpoint import CheckpointError
+from navrl.experiment.evaluation import evaluate
+from navrl.experiment.export import env_for, load_policy
 from navrl.planning import CYLINDER, extract_path, oracle_policy, sample_episodes
 from navrl.planning.evaluate import solve_targets, t_opt
 

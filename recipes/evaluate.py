@@ -22,11 +22,11 @@ from pathlib import Path
 import torch
 
 from envs.navigation import TASKS, CylinderNavigationEnv, sensor_set_names, task_record
-from navrl.checkpoint import CheckpointError
-from navrl.evaluation import evaluate
-from navrl.export import env_for, load_policy
-from navrl.figures import plot_evaluation
-from navrl.policies import naive_policy
+from navrl.experiment.checkpoint import CheckpointError
+from navrl.experiment.evaluation import evaluate
+from navrl.experiment.export import env_for, load_policy
+from navrl.experiment.figures import plot_evaluation
+from navrl.experiment.policies import naive_policy
 
 EVAL_SEED = 20_210_412
 

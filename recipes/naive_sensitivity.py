@@ -4,7 +4,7 @@
     python recipes/naive_sensitivity.py --episodes 2500 --out /tmp/naive  # quicker
 
 Evaluation only (no training): the naive heading atan2(Δy, Δx) on the common evaluation episodes, once per task
-variant (`navrl.sensitivity`).  Writes `<out>/naive_sensitivity.json`, `.csv` and `.png` and prints the table.
+variant (`navrl.experiment.sensitivity`).  Writes `<out>/naive_sensitivity.json`, `.csv` and `.png` and prints the table.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 
 from envs.navigation.render import _plt
-from navrl.sensitivity import naive_sensitivity, sensitivity_variants
-from navrl.train import EVAL_SEED
+from navrl.experiment.config import EVAL_SEED
+from navrl.experiment.sensitivity import naive_sensitivity, sensitivity_variants
 
 #: the published naive success (percent, mean ± std) and the letter's
 PUBLISHED, LETTER = (1.3, 0.4), 1.2

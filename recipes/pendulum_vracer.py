@@ -14,10 +14,10 @@ from torchrl.collectors import Collector
 from torchrl.envs import GymEnv
 from torchrl.record.loggers import CSVLogger
 
-from navrl.loss import VRACERLoss
-from navrl.networks import make_actor_critic
-from navrl.replay import ReFERReplayBuffer
-from navrl.training import VRACERTrainer, evaluate_policy
+from navrl.vracer.learner import VRACERTrainer, evaluate_policy
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer
 
 
 def main(argv=None) -> float:

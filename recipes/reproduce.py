@@ -6,11 +6,11 @@
     python recipes/reproduce.py --swimmers velocity --seeds 3 --episodes 5000 --out results/velocity_only
     python recipes/reproduce.py --resume                          # continue an interrupted study
     python recipes/reproduce.py --paper --out results/paper       # the letter's V-RACER values (lr, N, N_min, F)
-    python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.distributed)
+    python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.backends.ray)
 
-Training: the runs train in stacks with stacked parameters (`navrl.multirun`, equal to separate `train(cfg)` runs
+Training: the runs train in stacks with stacked parameters (`navrl.experiment.stacked_runs`, equal to separate `train(cfg)` runs
 up to floating-point noise), in `--processes` processes side by side (default: one per core, one torch thread each),
-the runs dealt to processes and stacks so that the slowest process finishes first (`navrl.multirun.schedule`);
+the runs dealt to processes and stacks so that the slowest process finishes first (`navrl.experiment.schedule`);
 every hyper-parameter is `SwimmerConfig()`'s default at run time, `--set NAME=VALUE` overrides any of them, and
 `--task` picks the task preset (letter: success within D/12; published: D/6).  Evaluation: each run on
 `--eval-episodes` (2,500) deterministic episodes with the common evaluation seed, the naive policy on
@@ -20,7 +20,7 @@ Writes under `--out` (default `results/`): `summary.json` (everything, machine-r
 per run), `swimmers.csv` (mean +- std over seeds beside the letter's and the published values), `figures/*.png`
 (also logged to TensorBoard under `<out>/runs/tensorboard/study`), `policies/`, `run_summaries/`,
 `training_episodes.npz` and `periodic_evaluations.csv` (what is committed of the runs:
-`navrl.export.export_run_outputs`), and `runs/` (the training runs: checkpoints, policies, TensorBoard logs;
+`navrl.experiment.export.export_run_outputs`), and `runs/` (the training runs: checkpoints, policies, TensorBoard logs;
 large, git-ignored).
 """
 
@@ -43,14 +43,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from envs.navigation import TASKS, CylinderNavigationEnv, NavigationConfig, task_preset, task_record
 from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, _plt, draw_flow, plot_trajectories
-from navrl.checkpoint import load_checkpoint
-from navrl.evaluation import EvaluationResult, evaluate
-from navrl.export import export_run_outputs, load_policy, tensorboard_scalars
-from navrl.figures import plot_heading_field
-from navrl.monitor import EpisodeRecord, ResumableTensorboardLogger
-from navrl.multirun import plan_processes, train_in_processes
-from navrl.policies import naive_policy
-from navrl.train import EVAL_SEED, PAPER, SwimmerConfig
+from navrl.experiment.checkpoint import load_checkpoint
+from navrl.experiment.config import EVAL_SEED, PAPER, SwimmerConfig
+from navrl.experiment.evaluation import EvaluationResult, evaluate
+from navrl.experiment.export import export_run_outputs, load_policy, tensorboard_scalars
+from navrl.experiment.figures import plot_heading_field
+from navrl.experiment.monitor import EpisodeRecord, ResumableTensorboardLogger
+from navrl.experiment.policies import naive_policy
+from navrl.experiment.schedule import plan_processes, train_in_processes
 
 SWIMMERS = ("flow_blind", "vorticity", "velocity")
 #: the letter's success rates (percent) and how it states them
@@ -85,7 +85,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
                    help="override SwimmerConfig fields of every run, e.g. --set warmup_frames=4096 lr=3e-4")
     p.add_argument("--paper", action="store_true",
-                   help="the letter's V-RACER values for every run (navrl.train.PAPER: " +
+                   help="the letter's V-RACER values for every run (navrl.experiment.config.PAPER: " +
                         ", ".join(f"{k}={v:g}" for k, v in PAPER.items()) + "); --set and --quick still win")
     p.add_argument("--resume", action="store_true", help="continue the runs found in <out>/runs")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
@@ -146,7 +146,7 @@ def train_study(configs: dict[str, list[SwimmerConfig]], backend: str, ray_addre
     and its own wall time (the whole Ray sweep for `ray`)."""
     runs = [c for cfgs in configs.values() for c in cfgs]
     if backend == "ray":
-        from navrl.distributed import run_on_ray  # imports Ray only when called
+        from navrl.backends.ray import run_on_ray  # imports Ray only when called
 
         t = time.perf_counter()
         try:  # one train() per Ray task, 1 + workers (= 1) Ray CPUs each: the cluster's CPUs bound the parallelism

@@ -6,10 +6,11 @@
     tensorboard --logdir runs/tensorboard         # watch it
 
 The whole story (env, policy, collector, ReF-ER memory, V-RACER loss, optimiser, logger, loop) is
-`navrl.train.train`; this file only says which swimmer. Every hyper-parameter is a flag (see --help).
+`navrl.experiment.single_run.train`; this file only says which swimmer. Every hyper-parameter is a flag (see --help).
 """
 
-from navrl.train import SwimmerConfig, parse_args, train
+from navrl.experiment.config import SwimmerConfig, parse_args
+from navrl.experiment.single_run import train
 
 CONFIG = SwimmerConfig(sensors="flow_blind")
 

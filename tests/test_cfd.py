@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from envs.cfd.__main__ import main as cfd_main
-from envs.cfd.generate import CylinderWakeRun, RecordingPlan
-from envs.cfd.shedding import shedding_stats, upward_crossings
-from envs.cfd.solver import CylinderConfig, CylinderFlowSolver, cylinder_links, strouhal_reference
-from envs.flow_field import FlowField
+from envs.flow.cfd.__main__ import main as cfd_main
+from envs.flow.cfd.generate import CylinderWakeRun, RecordingPlan
+from envs.flow.cfd.shedding import shedding_stats, upward_crossings
+from envs.flow.cfd.solver import CylinderConfig, CylinderFlowSolver, cylinder_links, strouhal_reference
+from envs.flow.field import FlowField
 
 TINY = dict(re=100.0, diameter_cells=8, u_lattice=0.1, x_min=-4.0, x_max=10.0, half_height=4.0, sponge_length=3.0)
 

@@ -8,7 +8,7 @@ import random
 import pytest
 import torch
 
-from navrl.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from navrl.experiment.checkpoint import CheckpointError, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 
 
 def test_round_trip_and_kind(tmp_path):

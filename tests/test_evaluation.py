@@ -10,8 +10,8 @@ import torch
 
 from envs.navigation import CylinderNavigationEnv
 from envs.navigation.render import animate_rollout, plot_trajectories
-from navrl.evaluation import evaluate
-from navrl.policies import naive_policy
+from navrl.experiment.evaluation import evaluate
+from navrl.experiment.policies import naive_policy
 
 
 def test_naive_policy_points_at_the_target():

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from envs.flow_field import NAVIGATION_AREA, FlowField, FlowFieldError, default_dataset_path, write_dataset
+from envs.flow.field import NAVIGATION_AREA, FlowField, FlowFieldError, default_dataset_path, write_dataset
 
 
 def _attrs(period: float) -> dict:
@@ -36,7 +36,7 @@ def test_round_trip_of_written_dataset(tmp_path):
 
 
 def test_missing_file_says_how_to_generate(tmp_path):
-    with pytest.raises(FileNotFoundError, match="python -m envs.cfd"):
+    with pytest.raises(FileNotFoundError, match="python -m envs.flow.cfd"):
         FlowField.load(tmp_path / "nope.h5")
 
 

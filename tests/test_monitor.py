@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from navrl.monitor import EpisodeRecord, ResumableTensorboardLogger
+from navrl.experiment.monitor import EpisodeRecord, ResumableTensorboardLogger
 
 
 def _scalars(logdir, tag):

@@ -20,11 +20,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from navrl.checkpoint import load_checkpoint
-from navrl.loss import VRACERLoss
-from navrl.multirun import StackedActorCritic, StackedAdam, check_stackable, stacked_vracer_core, train_many
-from navrl.networks import ActorCriticNet
-from navrl.train import SwimmerConfig, train
+from navrl.experiment.checkpoint import load_checkpoint
+from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.single_run import train
+from navrl.experiment.stacked_runs import check_stackable, train_many
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import ActorCriticNet
+from navrl.vracer.stacked_adam import StackedAdam
+from navrl.vracer.stacked_learner import stacked_vracer_core
+from navrl.vracer.stacked_net import StackedActorCritic
 
 TINY = dict(workers=0, envs_per_worker=16, frames_per_batch=128, warmup_frames=600, batch_size=64, memory_size=4096,
             eval_every=60, eval_episodes=32, final_eval_episodes=64, checkpoint_every=40, compile=False,

@@ -6,9 +6,9 @@ import pytest
 import torch
 
 from envs.navigation import CylinderNavigationEnv, task_preset
-from navrl.evaluation import evaluate
-from navrl.policies import naive_policy
-from navrl.sensitivity import Variant, naive_sensitivity, sensitivity_variants
+from navrl.experiment.evaluation import evaluate
+from navrl.experiment.policies import naive_policy
+from navrl.experiment.sensitivity import Variant, naive_sensitivity, sensitivity_variants
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

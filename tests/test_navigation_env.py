@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from envs.flow_field import FlowField
+from envs.flow.field import FlowField
 from envs.navigation import (
     COLLISION,
     EXIT,

@@ -21,13 +21,15 @@ import torch
 from tensordict import TensorDict
 
 from envs.navigation import CylinderNavigationEnv
-from navrl.checkpoint import load_checkpoint
-from navrl.distributed import RAY_INSTALL_HINT, CollectorWorkerError, RayRuntime, WorkerTag, run_on_ray
-from navrl.loss import VRACERLoss
-from navrl.networks import make_actor_critic
-from navrl.replay import ReFERReplayBuffer
-from navrl.train import SwimmerConfig, make_collector, parse_args, train
-from navrl.training import VRACERTrainer
+from navrl.backends.ray import RAY_INSTALL_HINT, CollectorWorkerError, RayRuntime, WorkerTag, run_on_ray
+from navrl.experiment.checkpoint import load_checkpoint
+from navrl.experiment.config import SwimmerConfig, parse_args
+from navrl.experiment.factories import make_collector
+from navrl.experiment.single_run import train
+from navrl.vracer.learner import VRACERTrainer
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[1]
 # 2 workers x 16 swimmers, 8 steps per batch; random-policy episodes last ~30 steps, so ~1 episode per batch/worker
@@ -75,7 +77,7 @@ def _kill_after_checkpoint(ckpt: Path, actor_name: str, min_episodes: int, out: 
 def test_missing_ray_says_how_to_install_it(tmp_path):
     """With Ray not importable, --backend ray fails before writing anything, naming the install command."""
     code = ("import sys; sys.modules['ray'] = None\n"  # makes `import ray` raise ImportError, as without the extra
-            "from navrl.train import SwimmerConfig, train\n"
+            "from navrl.experiment.config import SwimmerConfig\nfrom navrl.experiment.single_run import train\n"
             f"train(SwimmerConfig(backend='ray', out_dir={str(tmp_path)!r}, episodes=1))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert res.returncode != 0
@@ -128,7 +130,7 @@ def test_killed_worker_is_restarted_and_training_goes_on(tmp_path, caplog):
                         ray_max_restarts=3, **TINY)
     kill = {}
     thread = _kill_after_checkpoint(tmp_path / "restart" / "checkpoint.pt", "navrl/restart/g0/w0", 40, kill)
-    with caplog.at_level("WARNING", logger="navrl.distributed"):
+    with caplog.at_level("WARNING", logger="navrl.backends.ray"):
         summary = train(cfg)
     thread.join(timeout=5)
     assert kill.get("killed"), "the worker was not killed during the run"

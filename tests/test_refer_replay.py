@@ -16,8 +16,8 @@ from torchrl.data.tensor_specs import Composite, Unbounded
 from torchrl.envs import EnvBase, GymEnv, SerialEnv, StepCounter, TransformedEnv
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from navrl.networks import make_actor_critic
-from navrl.replay import ReFERReplayBuffer, sample_distinct
+from navrl.vracer.networks import make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer, sample_distinct
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from navrl.replay import ReFERReplayBuffer
-from navrl.retrace import (
+from navrl.vracer.replay import ReFERReplayBuffer
+from navrl.vracer.retrace import (
     BlockedLinearRecurrence,
     retrace_coefficients,
     retrace_targets,

@@ -1,4 +1,4 @@
-"""Dealing a study's runs to processes and stacks (`navrl.multirun.schedule`), and training them side by side."""
+"""Dealing a study's runs to processes and stacks (`navrl.experiment.schedule`), and training them side by side."""
 
 from __future__ import annotations
 
@@ -8,11 +8,10 @@ import json
 import pytest
 import torch
 
-from navrl.checkpoint import load_checkpoint
-from navrl.multirun import plan_processes, train_in_processes
-from navrl.multirun.schedule import estimated_steps, stack_cost
-from navrl.multirun.trainer import observation_dim
-from navrl.train import SwimmerConfig
+from navrl.experiment.checkpoint import load_checkpoint
+from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.schedule import estimated_steps, plan_processes, stack_cost, train_in_processes
+from navrl.experiment.stacked_runs import observation_dim
 
 SWIMMERS = ("flow_blind", "vorticity", "velocity")
 

@@ -18,9 +18,10 @@ from envs.navigation import (
     task_preset,
     task_record,
 )
-from navrl.export import env_for, export_policy, load_policy, task_config
-from navrl.networks import make_actor_critic
-from navrl.train import SwimmerConfig, check_resumed_task, parse_args
+from navrl.experiment.config import SwimmerConfig, parse_args
+from navrl.experiment.export import env_for, export_policy, load_policy, task_config
+from navrl.experiment.run import check_resumed_task
+from navrl.vracer.networks import make_actor_critic
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -81,8 +82,8 @@ def test_segment_arrival_counts_a_step_that_passes_over_the_target():
 def test_success_radius_is_what_the_env_judges():
     """The same episodes with the published radius succeed at least as often, and at least once more here."""
     def naive_success(task: str) -> torch.Tensor:
-        from navrl.evaluation import evaluate
-        from navrl.policies import naive_policy
+        from navrl.experiment.evaluation import evaluate
+        from navrl.experiment.policies import naive_policy
 
         env = CylinderNavigationEnv(400, sensors="flow_blind", task=task)
         return evaluate(env, naive_policy(), 400, seed=3).success

@@ -14,8 +14,10 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from navrl.checkpoint import load_checkpoint
-from navrl.train import SwimmerConfig, parse_args, summary_text, train
+from navrl.experiment.checkpoint import load_checkpoint
+from navrl.experiment.config import SwimmerConfig, parse_args
+from navrl.experiment.run import summary_text
+from navrl.experiment.single_run import train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(episodes=120, workers=0, envs_per_worker=16, frames_per_batch=128, warmup_frames=600, batch_size=64,
@@ -78,7 +80,7 @@ def test_command_line_overrides_every_field():
 
 
 def test_paper_flag_restores_the_letters_values_and_explicit_flags_win():
-    from navrl.train import PAPER
+    from navrl.experiment.config import PAPER
 
     cfg = parse_args(SwimmerConfig(lr=5e-4, memory_size=2**16, frames_per_gradient_step=2.0), ["--paper"])
     assert all(getattr(cfg, k) == v for k, v in PAPER.items())

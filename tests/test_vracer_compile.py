@@ -4,9 +4,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from navrl.loss import VRACERLoss
-from navrl.networks import ActorCriticNet, make_actor_critic
-from navrl.replay import ReFERReplayBuffer
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import ActorCriticNet, make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer
 
 
 def _episodes(n_envs=6, steps=90, episode=30, seed=0):

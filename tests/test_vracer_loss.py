@@ -7,9 +7,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from navrl.loss import VRACERLoss
-from navrl.networks import ActorCriticNet
-from navrl.refer import (
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import ActorCriticNet
+from navrl.vracer.refer import (
     ReFERSchedule,
     annealed,
     c_max_schedule,

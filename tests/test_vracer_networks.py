@@ -7,8 +7,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
-from navrl.distributions import RedrawnNormal
-from navrl.networks import ActorCriticNet, make_actor_critic
+from navrl.vracer.distributions import RedrawnNormal
+from navrl.vracer.networks import ActorCriticNet, make_actor_critic
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -10,7 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from ..flow_field import FlowField
+from ..flow.field import FlowField
 from .config import NavigationConfig, resolve_task
 from .sensors import Sensor, resolve_sensors
 from .swimmers import SwimmerBatch

@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ..flow_field import FlowField
+from ..flow.field import FlowField
 from .config import NavigationConfig, resolve_task
 from .sensors import resolve_sensors
 from .swimmers import FAILURE_NAMES, SwimmerBatch

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..flow_field import FlowField
+from ..flow.field import FlowField
 from .config import NavigationConfig
 
 SUCCESS_COLOR, FAILURE_COLOR = "#1a9641", "#d7191c"
@@ -71,7 +71,7 @@ def plot_trajectories(
 ):
     """Paths over the vorticity field, green for successes and red for failures; returns the figure.
 
-    trajectories: (T + 1, K, 2) positions, NaN after each episode's end (as `navrl.evaluation` returns them).
+    trajectories: (T + 1, K, 2) positions, NaN after each episode's end (as `navrl.experiment.evaluation` returns them).
     """
     plt = _plt()
     trajectories = np.asarray(trajectories)

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ..flow_field import FlowField
+from ..flow.field import FlowField
 from .config import NavigationConfig
 from .sensors import Sensor, SensorReading
 

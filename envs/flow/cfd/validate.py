@@ -1,7 +1,7 @@
 """Validate a flow dataset against 2-D reference values, and draw it.
 
-    python -m envs.cfd.validate                       # the packaged dataset
-    python -m envs.cfd.validate other.h5 --compare envs/data/cylinder_re400.h5   # grid-convergence line
+    python -m envs.flow.cfd.validate                       # the packaged dataset
+    python -m envs.flow.cfd.validate other.h5 --compare envs/flow/data/cylinder_re400.h5   # grid-convergence line
 
 Prints St, mean C_d and C_l amplitude against the reference ranges, the steadiness of the lift, blockage, the
 periodicity of the raw simulation, the divergence of the stored velocity, and writes a PNG with a vorticity snapshot
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..flow_field import FlowField
+from ..field import FlowField
 from .solver import strouhal_reference
 
 # acceptance ranges at Re = 400 (see README, "The flow dataset")
@@ -103,7 +103,7 @@ def report(path: str | Path | None) -> tuple[FlowField, dict, np.ndarray | None]
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m envs.cfd.validate", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m envs.flow.cfd.validate", description=__doc__.split("\n\n")[0])
     p.add_argument("path", nargs="?", default=None, help="dataset (default: the packaged Re = 400 wake)")
     p.add_argument("--compare", default=None, help="a second dataset (e.g. another resolution) to compare with")
     p.add_argument("--figure", type=Path, default=Path("docs/figures/flow_validation.png"), help="PNG to write")

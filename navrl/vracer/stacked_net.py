@@ -1,4 +1,4 @@
-"""K :class:`~navrl.networks.ActorCriticNet` of one architecture held as stacked ``[K, ...]`` tensors.
+"""K :class:`~navrl.vracer.networks.ActorCriticNet` of one architecture held as stacked ``[K, ...]`` tensors.
 
 Why ``torch.func`` (``vmap`` over ``functional_call``) and not hand-written batched matmuls: the learner then runs
 the very ``ActorCriticNet.forward`` a single run uses (no second copy of the architecture to keep in sync), and on
@@ -9,7 +9,7 @@ forward/backward is bit-for-bit the unbatched computation with MKL, which is wha
 runs exactly.
 
 Each run also gets *views*: an ``nn.Module`` that computes run ``k`` alone from slice ``k`` (what its collector
-and its replay memory call), and an :class:`~navrl.networks.ObservationNormalizer` whose buffers are slice ``k``
+and its replay memory call), and an :class:`~navrl.vracer.networks.ObservationNormalizer` whose buffers are slice ``k``
 of the stacked ones (so the run's memory moves them in place, as in a single run).
 """
 
@@ -23,7 +23,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, stack_module_state, vmap
 
-from navrl.networks import ActorCriticNet, ObservationNormalizer
+from navrl.vracer.networks import ActorCriticNet, ObservationNormalizer
 
 __all__ = ["RunView", "StackedActorCritic"]
 

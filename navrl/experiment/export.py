@@ -12,9 +12,9 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name, task_numbers, task_preset
+from navrl.vracer.networks import ActorCriticNet, make_actor_critic
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .networks import ActorCriticNet, make_actor_critic
 
 
 def policy_payload(net: ActorCriticNet, net_kwargs: dict, sensors: str, config: NavigationConfig) -> dict:
@@ -45,7 +45,7 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> tuple[T
     """(policy module, policy payload) from an exported policy or a training checkpoint.
 
     The module reads "observation" and writes "loc", "scale", "state_value" and "action"; evaluate it under
-    `set_exploration_type(ExplorationType.DETERMINISTIC)` for the mean heading (as `navrl.evaluation` does).
+    `set_exploration_type(ExplorationType.DETERMINISTIC)` for the mean heading (as `navrl.experiment.evaluation` does).
     """
     ckpt = load_checkpoint(path, kind=("policy", "training"))
     payload = ckpt["policy"]

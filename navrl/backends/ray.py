@@ -2,16 +2,16 @@
 
 Two ways to use a Ray cluster, both behind an optional extra (``pip install -e .[ray]``):
 
-* ``--backend ray`` (:class:`RayCollectorGroup`, built by :func:`navrl.train.make_collector`): the collectors are
+* ``--backend ray`` (:class:`RayCollectorGroup`, built by :func:`navrl.experiment.config.make_collector`): the collectors are
   TorchRL's own Ray workers (``Collector(backend="ray")``, i.e. :class:`~torchrl.collectors.distributed.RayCollector`)
   and policy weights travel through TorchRL's :class:`~torchrl.weight_update.RayWeightSyncScheme`; the learner, the
   ReF-ER memory and the loss stay in the driver.  The group adds what this recipe needs on top: trajectory ids that
   are unique across workers, weight pushes that do not stall an asynchronous collection, and restarts of the
   workers when one dies.
-* :func:`run_on_ray`: one :func:`navrl.train.train` per Ray task, for sweeps and the reproduction study, each run
+* :func:`run_on_ray`: one :func:`navrl.experiment.single_run.train` per Ray task, for sweeps and the reproduction study, each run
   writing its own directory.
 
-Nothing here imports Ray at module level, so the core install can import :mod:`navrl.train` without it.
+Nothing here imports Ray at module level, so the core install can import :mod:`navrl.experiment` without it.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 
 if TYPE_CHECKING:
-    from navrl.train import SwimmerConfig
+    from navrl.experiment.config import SwimmerConfig
 
 __all__ = [
     "RAY_INSTALL_HINT", "CollectorWorkerError", "RayCollectorGroup", "RayRuntime", "SweepError", "WorkerTag",
@@ -117,7 +117,7 @@ class WorkerTag:
 
     Why: every Ray worker holds its own TorchRL ``Collector``, whose trajectory counter starts at 0, so two workers
     (or a worker and its restarted successor) hand out the same ``("collector", "traj_ids")``.  The ReF-ER
-    :class:`~navrl.replay.EpisodeWriter` assembles episodes by that id and would splice steps of different
+    :class:`~navrl.vracer.replay.EpisodeWriter` assembles episodes by that id and would splice steps of different
     episodes together.  Local multi-process collectors share one counter and do not need this.  The worker-local
     id (an int32 counter) stays in the low 32 bits; the slot ``generation * num_workers + worker`` goes above.
     ``("collector", "worker")`` tells the driver which worker a batch came from.
@@ -380,7 +380,7 @@ def _train_task(cfg: SwimmerConfig) -> dict:
     """One sweep run inside a Ray worker: train, and say where its files are."""
     import ray
 
-    from navrl.train import train
+    from navrl.experiment.single_run import train
 
     torch.set_num_threads(cfg.threads)
     cfg = dataclasses.replace(cfg, progress=False)  # many bars interleaved through Ray's log forwarding: noise
@@ -403,7 +403,7 @@ def run_on_ray(
     num_cpus: int | None = None,
     max_retries: int = 2,
 ) -> list[dict]:
-    """Train every config, one :func:`navrl.train.train` per Ray task; return their summaries in config order.
+    """Train every config, one :func:`navrl.experiment.single_run.train` per Ray task; return their summaries in config order.
 
     Runs are independent (own seed, own ``<out_dir>/<name>``), so the sweep's wall time divides by the number of
     runs the cluster holds at once: ``total CPUs // cpus_per_run``.  Each summary gains ``"ray"``: the host, node
@@ -411,7 +411,7 @@ def run_on_ray(
     sees (or the files stay on the node that ran them).
 
     Args:
-        configs: one :class:`~navrl.train.SwimmerConfig` per run, ``backend="local"`` (a run's collectors are its
+        configs: one :class:`~navrl.experiment.config.SwimmerConfig` per run, ``backend="local"`` (a run's collectors are its
             own processes on its node; nested Ray collectors would compete with the sweep for CPUs).
         address: Ray cluster address; ``None`` uses this process's Ray or starts a local instance for the sweep.
         cpus_per_run: Ray CPUs reserved per run; default ``1 + cfg.workers`` (the learner and its collectors).

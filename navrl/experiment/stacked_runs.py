@@ -1,6 +1,6 @@
 """Train K runs in one process: `train_many(configs)` is `train(cfg)` for each config, stacked.
 
-Read it beside `navrl.train.train`; the story is the same and every piece that can be is the same object:
+Read it beside `navrl.experiment.single_run.train`; the story is the same and every piece that can be is the same object:
 
 * each run keeps its own env and in-process TorchRL `Collector` (seeded as its single run), its own
   `ReFERReplayBuffer` (sampler generator, reward scale, normaliser statistics, beta, c_max, far fraction), its
@@ -32,25 +32,19 @@ from tqdm import tqdm
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_preset, task_record
 from envs.navigation.sensors import resolve_sensors
-from navrl.checkpoint import load_checkpoint, save_checkpoint
-from navrl.export import export_policy, policy_payload
-from navrl.loss import VRACERLoss
-from navrl.monitor import EpisodeRecord, ResumableTensorboardLogger
-from navrl.networks import actor_critic_modules, make_actor_critic
-from navrl.replay import ReFERReplayBuffer
-from navrl.train import (
-    SwimmerConfig,
-    check_resumed_task,
-    final_evaluation,
-    finished_episodes,
-    log_periodic_evaluation,
-    make_collector,
-)
-from navrl.training import gradient_steps_owed
-
-from .arena import ArenaEpisodeStorage, MemoryArena
-from .learner import StackedVRACER
-from .stacked_net import StackedActorCritic
+from navrl.experiment.checkpoint import load_checkpoint, save_checkpoint
+from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.export import export_policy, policy_payload
+from navrl.experiment.factories import finished_episodes, make_collector
+from navrl.experiment.monitor import EpisodeRecord, ResumableTensorboardLogger
+from navrl.experiment.run import check_resumed_task, final_evaluation, log_periodic_evaluation
+from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
+from navrl.vracer.learner import gradient_steps_owed
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import actor_critic_modules, make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer
+from navrl.vracer.stacked_learner import StackedVRACER
+from navrl.vracer.stacked_net import StackedActorCritic
 
 __all__ = ["PER_RUN_FIELDS", "MultiRunTrainer", "RunRNG", "check_stackable", "configs_for_seeds", "observation_dim",
            "train_many"]
@@ -148,7 +142,7 @@ def train_many(configs: list[SwimmerConfig], progress: bool | None = None, posit
     """Train the runs of `configs` (one network and learner set-up, sensor sets of one
     observation size: see `check_stackable`) together; returns each run's summary,
     in order, as `train` returns and writes it (plus the stacking details).  `position`: the progress bar's line
-    (processes training side by side, `navrl.multirun.schedule`)."""
+    (processes training side by side, `navrl.experiment.schedule`)."""
     return MultiRunTrainer(configs, progress=progress, position=position).train()
 
 
@@ -328,7 +322,7 @@ class MultiRunTrainer:
 
 # ---------------------------------------------------------------------------------------------------- per-run chores
 def _log_diagnostics(r: _Run, learner: StackedVRACER, elapsed: float, model_steps: int) -> None:
-    """The scalars `navrl.train.log_diagnostics` writes for a single run, from run `r`'s slice of the last step."""
+    """The scalars `navrl.experiment.config.log_diagnostics` writes for a single run, from run `r`'s slice of the last step."""
     out, j = r.last
     buffer, step = r.buffer, r.record.count
     scalars = {f"loss/{k}": float(out[k][j]) for k in ("loss_policy", "loss_value", "loss_kl")}

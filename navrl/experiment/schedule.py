@@ -25,9 +25,9 @@ import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from navrl.train import SwimmerConfig
+from navrl.experiment.config import SwimmerConfig
 
-from .trainer import observation_dim, train_many
+from .stacked_runs import observation_dim, train_many
 
 __all__ = ["STEP_COST_MS", "TRANSITIONS_PER_EPISODE", "ProcessPlan", "estimated_steps", "plan_processes",
            "stack_cost", "train_in_processes"]

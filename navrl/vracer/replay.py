@@ -2,7 +2,7 @@
 
 Why this split: TorchRL's writer/sampler/storage roles map one to one onto what ReF-ER needs --
 :class:`EpisodeWriter` turns collector batches (which cut episodes anywhere) into whole episodes,
-:class:`DistinctUniformSampler` draws B distinct steps, :class:`~navrl.episode_storage.EpisodeStorage` keeps
+:class:`DistinctUniformSampler` draws B distinct steps, :class:`~navrl.vracer.episode_storage.EpisodeStorage` keeps
 flat tensors plus the Retrace state.  :class:`ReFERReplayBuffer` adds what is specific to ReF-ER: the ``beta``
 and ``c_max`` schedules, the far-policy fraction, reward/observation statistics and the post-step update.
 Its :meth:`~ReFERReplayBuffer.sample` is a lean version of TorchRL's (no locks, transforms or prefetch),
@@ -23,9 +23,9 @@ from torch import Tensor
 from torchrl.data import ReplayBuffer
 from torchrl.data.replay_buffers import Sampler, Writer
 
-from navrl.episode_storage import Episode, EpisodeStorage
-from navrl.networks import ObservationNormalizer
-from navrl.refer import ReFERSchedule
+from navrl.vracer.episode_storage import Episode, EpisodeStorage
+from navrl.vracer.networks import ObservationNormalizer
+from navrl.vracer.refer import ReFERSchedule
 
 __all__ = ["DistinctUniformSampler", "EpisodeWriter", "ReFERKeys", "ReFERReplayBuffer", "complete_distinct",
            "sample_distinct"]
@@ -255,7 +255,7 @@ class ReFERReplayBuffer(ReplayBuffer):
         seed: seeds the buffer's own ``torch.Generator`` (sampling).
         compile: ``torch.compile`` the two per-step kernels (minibatch gather + targets, post-step update).
         storage_cls: the :class:`EpisodeStorage` class (or a factory with its signature) to build the memory with,
-            e.g. one whose tensors live in a region shared by stacked runs (``navrl.multirun``).
+            e.g. one whose tensors live in a region shared by stacked runs (``navrl.experiment.stacked_runs``).
     """
 
     def __init__(
@@ -394,7 +394,7 @@ class ReFERReplayBuffer(ReplayBuffer):
         ``V(s_T)`` of the sampled truncated episode ends, then ``beta``, ``c_max`` and the periodic full passes.
 
         Public so that a caller that stores the replayed fields itself (stacked runs write every run's memory with
-        one batched kernel, ``navrl.multirun``) finishes the step exactly as ``update_replayed`` does.
+        one batched kernel, ``navrl.experiment.stacked_runs``) finishes the step exactly as ``update_replayed`` does.
         """
         storage = self._storage
         if truncated_ends.numel() and storage.value_fn is not None:

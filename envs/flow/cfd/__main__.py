@@ -1,6 +1,6 @@
 """Command line: generate a periodic cylinder-wake dataset.
 
-    python -m envs.cfd --re 400 --diameter-cells 32 --out envs/data/cylinder_re400.h5
+    python -m envs.flow.cfd --re 400 --diameter-cells 32 --out envs/flow/data/cylinder_re400.h5
 
 An interrupted run resumes from `<out>.ckpt` when started again with the same arguments.
 """
@@ -20,7 +20,7 @@ from .solver import CylinderConfig
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m envs.cfd",
+        prog="python -m envs.flow.cfd",
         description="Simulate 2-D flow past a cylinder (lattice Boltzmann) until the vortex shedding is periodic, "
         "measure the shedding period from the lift, and store whole periods of u, v, vorticity and pressure.",
     )

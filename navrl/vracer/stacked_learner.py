@@ -7,7 +7,7 @@ Per step, what is per run and what is shared:
   ``beta``/``c_max``, and finishing its memory update (``ReFERReplayBuffer.finish_replay_update``: ``V(s_T)`` of
   sampled truncated ends, ``beta``/``c_max``/far fraction, periodic full passes);
 * batched over runs: the minibatch gather and Retrace targets (arena kernels), the forward of every run's network
-  and the V-RACER surrogate (``vmap``, :func:`~navrl.refer.vracer_terms` broadcasting over ``[A, B]``), backward,
+  and the V-RACER surrogate (``vmap``, :func:`~navrl.vracer.refer.vracer_terms` broadcasting over ``[A, B]``), backward,
   Adam (:class:`StackedAdam`), and the store of ``rho``/``V`` with the coefficient refresh.
 """
 
@@ -18,8 +18,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from navrl.refer import annealed, vracer_terms
-from navrl.replay import ReFERReplayBuffer, complete_distinct, sample_distinct
+from navrl.vracer.refer import annealed, vracer_terms
+from navrl.vracer.replay import ReFERReplayBuffer, complete_distinct, sample_distinct
 
 from .arena import ArenaEpisodeStorage, MemoryArena, arena_gather, arena_replay_update
 from .stacked_adam import StackedAdam
@@ -37,7 +37,7 @@ def stacked_vracer_core(
     behavior_loc: Tensor, behavior_scale: Tensor, retrace_target: Tensor, beta: Tensor, c_max: Tensor,
     kl_direction: str,
 ) -> tuple[Tensor, ...]:
-    """``navrl.loss._vracer_core`` for ``A`` runs at once: inputs ``[A, B, ...]``, ``beta``/``c_max`` ``[A, 1]``;
+    """``navrl.vracer.loss._vracer_core`` for ``A`` runs at once: inputs ``[A, B, ...]``, ``beta``/``c_max`` ``[A, 1]``;
     per-run batch means ``[A]`` (plus ``rho`` and ``V`` per sample ``[A, B]``).  One function for ``torch.compile``."""
     loc, scale, value = batched_net(params, buffers, observation)
     value = value.squeeze(-1)
@@ -63,11 +63,11 @@ class StackedVRACER:
     Args:
         stack: the runs' networks.
         buffers: run ``k``'s :class:`ReFERReplayBuffer`, built on an :class:`ArenaEpisodeStorage` of ``arena``
-            with ``value_network``/``obs_normalizer`` views of ``stack`` (see ``navrl.multirun.trainer``).
+            with ``value_network``/``obs_normalizer`` views of ``stack`` (see ``navrl.experiment.stacked_runs``).
         arena: the shared memory arena.
         batch_size: B, distinct steps per run and step.
         lr, lr_anneal: base learning rate and ``A`` of ``lr / (1 + A k)`` (k: each run's gradient-step count).
-        kl_direction: as :class:`~navrl.loss.VRACERLoss`.
+        kl_direction: as :class:`~navrl.vracer.loss.VRACERLoss`.
         compile: ``torch.compile`` the network + surrogate core and the two memory kernels.
     """
 

@@ -19,9 +19,9 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
-from navrl.loss import VRACERLoss
-from navrl.refer import annealed
-from navrl.replay import ReFERReplayBuffer
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.refer import annealed
+from navrl.vracer.replay import ReFERReplayBuffer
 
 __all__ = ["VRACERTrainer", "evaluate_policy", "gradient_steps_owed"]
 
@@ -43,8 +43,8 @@ class VRACERTrainer:
 
     Args:
         collector: any TorchRL collector (or iterable of collected batches) feeding ``buffer``.
-        buffer: the :class:`~navrl.replay.ReFERReplayBuffer`.
-        loss: the :class:`~navrl.loss.VRACERLoss`.
+        buffer: the :class:`~navrl.vracer.replay.ReFERReplayBuffer`.
+        loss: the :class:`~navrl.vracer.loss.VRACERLoss`.
         optimizer: e.g. ``torch.optim.Adam(net.parameters(), lr=1e-4, fused=True)``; its lr is the base lr.
         frames_per_gradient_step: ``F`` (1 in the paper).
         warmup_frames: ``N_min``: no gradient step before the memory holds this many transitions; afterwards

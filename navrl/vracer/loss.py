@@ -10,8 +10,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import LossModule
 
-from navrl.networks import ActorCriticNet
-from navrl.refer import vracer_terms
+from navrl.vracer.networks import ActorCriticNet
+from navrl.vracer.refer import vracer_terms
 
 __all__ = ["VRACERLoss"]
 
@@ -58,7 +58,7 @@ class VRACERLoss(LossModule):
     ``importance_weight`` and ``state_value`` into the input so that the buffer can store them.
 
     Args:
-        actor_critic: the :class:`~navrl.networks.ActorCriticNet` (the same module the actor wraps).
+        actor_critic: the :class:`~navrl.vracer.networks.ActorCriticNet` (the same module the actor wraps).
         kl_direction: ``"behavior_current"`` (paper, ``D_KL(mu || pi)``, default) or ``"current_behavior"``
             (smarties, ``D_KL(pi || mu)``).
         compile: compile network forward + surrogate with ``torch.compile`` (fewer, fused ops).

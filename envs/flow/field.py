@@ -28,7 +28,7 @@ class FlowFieldError(ValueError):
 
 def default_dataset_path() -> Path:
     """The Re = 400 wake that ships inside the package."""
-    return Path(str(resources.files("envs.data").joinpath(DEFAULT_DATASET)))
+    return Path(str(resources.files("envs.flow.data").joinpath(DEFAULT_DATASET)))
 
 
 def _sample_kernel(
@@ -186,7 +186,7 @@ class FlowField:
         if not path.exists():
             raise FileNotFoundError(
                 f"flow dataset {path} does not exist; generate one with "
-                f"`python -m envs.cfd --re 400 --diameter-cells 32 --out {path}`"
+                f"`python -m envs.flow.cfd --re 400 --diameter-cells 32 --out {path}`"
             )
         unknown = [c for c in channels if c not in STORED_CHANNELS + GRADIENT_CHANNELS]
         if unknown:

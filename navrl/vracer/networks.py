@@ -15,7 +15,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from torchrl.modules import ProbabilisticActor
 
-from navrl.distributions import RedrawnNormal
+from navrl.vracer.distributions import RedrawnNormal
 
 if TYPE_CHECKING:
     from tensordict.utils import NestedKey
@@ -126,7 +126,7 @@ def actor_critic_modules(
 ) -> tuple[ProbabilisticActor, TensorDictModule]:
     """The policy and value views of any module mapping ``observation -> (loc, scale, state_value)``.
 
-    Shared by :func:`make_actor_critic` and the per-run views of stacked networks (``navrl.multirun``), so that a
+    Shared by :func:`make_actor_critic` and the per-run views of stacked networks (``navrl.experiment.stacked_runs``), so that a
     run acts through exactly the modules (and the same ``RedrawnNormal`` noise draws) a single run uses.
     """
     module = TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale", "state_value"])

@@ -3,10 +3,10 @@
 Why: a gradient step touches every run's memory twice (gather the minibatch and its Retrace targets; store the
 new ``rho``/``V`` and refresh the coefficients before the sampled steps).  As a Python loop over ``K`` memories
 those ~25 small ops per run cost about as much as the stacked network step itself.  Here each run keeps an
-ordinary :class:`~navrl.episode_storage.EpisodeStorage` (its own ring, FIFO eviction, episode bookkeeping, reward
+ordinary :class:`~navrl.vracer.episode_storage.EpisodeStorage` (its own ring, FIFO eviction, episode bookkeeping, reward
 scale, ``c_max``, far count, full recomputes: all unchanged code), but the tensors behind it are slice ``k`` of
 arena tensors, so the two per-step kernels below run once over all runs, reusing the storage's Retrace kernels
-(:func:`~navrl.retrace.query_blocked`, :func:`~navrl.retrace.refresh_blocks_`) with per-run row offsets.
+(:func:`~navrl.vracer.retrace.query_blocked`, :func:`~navrl.vracer.retrace.refresh_blocks_`) with per-run row offsets.
 Element by element they compute what ``EpisodeStorage``'s own kernels compute.
 """
 
@@ -15,8 +15,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from navrl.episode_storage import _FIRST, _RHO, _TRUNCATED, EpisodeStorage
-from navrl.retrace import query_blocked, refresh_blocks_
+from navrl.vracer.episode_storage import _FIRST, _RHO, _TRUNCATED, EpisodeStorage
+from navrl.vracer.retrace import query_blocked, refresh_blocks_
 
 __all__ = ["ArenaEpisodeStorage", "MemoryArena", "arena_gather", "arena_replay_update"]
 

@@ -25,7 +25,7 @@ from tensordict import TensorDict
 from torch import Tensor
 from torchrl.data.replay_buffers.storages import Storage
 
-from navrl.retrace import BlockedLinearRecurrence, query_blocked, refresh_blocks_
+from navrl.vracer.retrace import BlockedLinearRecurrence, query_blocked, refresh_blocks_
 
 __all__ = ["Episode", "EpisodeStorage"]
 

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..flow_field import write_dataset
+from ..field import write_dataset
 from .shedding import shedding_stats
 from .solver import CylinderConfig, CylinderFlowSolver, strouhal_reference
 
@@ -115,7 +115,7 @@ class CylinderWakeRun:
         self.checkpoint = Path(checkpoint) if checkpoint else self.out.with_suffix(".ckpt")
         self.checkpoint_every = checkpoint_every
         self.command = command or " ".join(
-            shlex.quote(a) for a in [Path(sys.executable).name, "-m", "envs.cfd", *sys.argv[1:]]
+            shlex.quote(a) for a in [Path(sys.executable).name, "-m", "envs.flow.cfd", *sys.argv[1:]]
         )
         self.show_progress = progress
         self.rows, self.cols, self.stride = _window_slices(config, plan)
@@ -340,7 +340,7 @@ class CylinderWakeRun:
             "cylinder_center": (0.0, 0.0),
             "cylinder_radius": 0.5,
             "solver": "D2Q9 lattice Boltzmann, regularised BGK, Bouzidi bounce-back, free-slip walls, "
-            "equilibrium inlet, inlet and outlet sponges (navrl envs.cfd)",
+            "equilibrium inlet, inlet and outlet sponges (navrl envs.flow.cfd)",
             "diameter_cells": cfg.diameter_cells,
             "u_lattice": cfg.u_lattice,
             "tau": cfg.tau,

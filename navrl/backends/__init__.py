@@ -1,0 +1,1 @@
+"""Where the work runs besides this process: Ray collectors and Ray sweeps (`navrl.backends.ray`)."""

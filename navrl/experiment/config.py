@@ -1,0 +1,119 @@
+"""Every hyper-parameter of a training run (`SwimmerConfig`), the letter's values (`PAPER`) and the command line.
+
+`parse_args` turns the config into a command line where each field is a flag; `--paper` switches the four V-RACER
+values the defaults changed back to the letter's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+from envs.navigation import TASKS
+
+__all__ = ["EVAL_SEED", "PAPER", "SwimmerConfig", "parse_args"]
+
+EVAL_SEED = 20_210_412  # distinct from every training seed; the same as recipes/evaluate.py
+
+
+@dataclass
+class SwimmerConfig:
+    """Every hyper-parameter of one training run.
+
+    Defaults: the letter's task and network, with four V-RACER values tuned so that a velocity swimmer trains in
+    about half an hour on two CPU cores (lr, N, N_min and F; see the README, "Training").  `--paper` restores
+    the letter's values (`PAPER`) for all four.
+    """
+
+    # what is trained
+    sensors: str = field(default="velocity", metadata={"help": "sensor set (see README, sensor table)"})
+    task: str = field(default="letter", metadata={"help": "task preset: letter (success within D/12) or published "
+                                                          "(the Nature Communications version: D/6)",
+                                                  "choices": tuple(TASKS)})
+    episodes: int = field(default=20_000, metadata={"help": "training episodes"})
+    seed: int = field(default=0, metadata={"help": "seed of the network, the memory's sampling and the envs"})
+    # collection
+    workers: int = field(default=1, metadata={"help": "collector processes; 0 collects in the training process"})
+    envs_per_worker: int = field(default=64, metadata={"help": "swimmers simulated at once in each collector"})
+    frames_per_batch: int = field(default=256, metadata={"help": "transitions per collected batch (all workers)"})
+    sync_collector: bool = field(default=False, metadata={"help": "MultiSyncCollector instead of MultiAsync"})
+    backend: str = field(default="local", metadata={"help": "collectors as local processes, or as Ray workers "
+                                                            "(needs the extra: pip install -e .[ray])",
+                                                    "choices": ("local", "ray")})
+    ray_address: str = field(default="", metadata={"help": "Ray cluster to join (auto, <head-ip>:6379); empty: a "
+                                                           "local Ray instance starts and stops with the run"})
+    ray_max_restarts: int = field(default=3, metadata={"help": "times the Ray collectors are rebuilt after a worker "
+                                                               "dies; 0 stops the run at the first death"})
+    # V-RACER / ReF-ER (algorithm.md)
+    batch_size: int = field(default=256, metadata={"help": "B, minibatch of distinct replayed steps"})
+    frames_per_gradient_step: float = field(default=2.0, metadata={"help": "F, observed transitions per step "
+                                                                              "(letter: 1, see --paper)"})
+    memory_size: int = field(default=2**16, metadata={"help": "N, replay memory capacity in steps (letter: 2^18)"})
+    warmup_frames: int = field(default=2**13, metadata={"help": "N_min, memory size before the first step "
+                                                                 "(letter: 2^15)"})
+    lr: float = field(default=5e-4, metadata={"help": "Adam learning rate, annealed as lr / (1 + A k) "
+                                                      "(letter: 1e-4)"})
+    gamma: float = field(default=0.995, metadata={"help": "discount"})
+    c_max: float = field(default=4.0, metadata={"help": "C of c_max(k) = 1 + C / (1 + A k)"})
+    far_tolerance: float = field(default=0.1, metadata={"help": "D, target far-policy fraction"})
+    anneal: float = field(default=5e-7, metadata={"help": "A, annealing of c_max and lr"})
+    kl_direction: str = field(default="behavior_current", metadata={"help": "behavior_current (paper) or "
+                                                                           "current_behavior (smarties)"})
+    hidden: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer widths"})
+    activation: str = field(default="softsign", metadata={"help": "softsign (paper era) or tanh"})
+    init_std: float = field(default=math.sqrt(0.2), metadata={"help": "initial policy std"})
+    compile: bool = field(default=True, metadata={"help": "torch.compile the loss and memory kernels (faster steps)"})
+    # evaluation, logging, checkpoints
+    eval_every: int = field(default=2000, metadata={"help": "episodes between deterministic evaluations"})
+    eval_episodes: int = field(default=500, metadata={"help": "episodes per periodic evaluation"})
+    final_eval_episodes: int = field(default=2500, metadata={"help": "episodes of the final evaluation"})
+    checkpoint_every: int = field(default=1000, metadata={"help": "episodes between checkpoints"})
+    out_dir: str = field(default="runs", metadata={"help": "where runs are written"})
+    name: str = field(default="", metadata={"help": "run name (default: <sensors>_seed<seed>)"})
+    resume: bool = field(default=False, metadata={"help": "continue the run in <out_dir>/<name> from its checkpoint"})
+    device: str = field(default="cpu", metadata={"help": "learner device (cpu or cuda)"})
+    threads: int = field(default=1, metadata={"help": "torch threads of the learner (the small MLP is overhead-"
+                                                     "bound; more threads next to busy collectors thrash)"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+
+    @property
+    def run_name(self) -> str:
+        return self.name or f"{self.sensors}_seed{self.seed}"
+
+    def net_kwargs(self) -> dict:
+        return {"hidden": tuple(self.hidden), "activation": self.activation, "init_scale": self.init_std}
+
+
+#: the letter's (paper-era smarties) V-RACER values, one flag away from the defaults: `--paper`
+PAPER = {"lr": 1e-4, "memory_size": 2**18, "frames_per_gradient_step": 1.0, "batch_size": 256,
+         "warmup_frames": 2**15}
+
+
+def parse_args(defaults: SwimmerConfig, argv: list[str] | None = None, description: str | None = None) -> SwimmerConfig:
+    """A command line with one flag per `SwimmerConfig` field, defaulting to `defaults`.
+
+    `--paper` switches the algorithm's hyper-parameters to the letter's values (`PAPER`); flags given explicitly
+    still win.
+    """
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--paper", action="store_true",
+                   help="use the letter's V-RACER values: " + ", ".join(f"{k}={v:g}" for k, v in PAPER.items()))
+    for f in dataclasses.fields(SwimmerConfig):
+        flag = "--" + f.name.replace("_", "-")
+        value = getattr(defaults, f.name)
+        if isinstance(value, bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=value, help=f.metadata["help"])
+        elif isinstance(value, tuple):
+            p.add_argument(flag, type=int, nargs="+", default=list(value), help=f.metadata["help"])
+        else:
+            p.add_argument(flag, type=type(value), default=value, help=f.metadata["help"],
+                           choices=f.metadata.get("choices"))
+    args = p.parse_args(argv)
+    if args.paper:
+        p.set_defaults(**PAPER)
+        args = p.parse_args(argv)
+    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items() if k != "paper"}
+    return dataclasses.replace(defaults, **values)
+
