@@ -41,18 +41,16 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import task_preset
 from navrl.experiment.config import SwimmerConfig
-from navrl.experiment.factories import make_collector
+from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.schedule import plan_processes, train_in_processes
 from navrl.experiment.single_run import train
 from navrl.experiment.stacked_runs import MultiRunTrainer, train_many
-from navrl.vracer import stacked_learner as learner_module
+from navrl.vracer.episode_storage import gather_minibatch, update_replayed_slots
 from navrl.vracer.learner import VRACERTrainer
-from navrl.vracer.loss import VRACERLoss
-from navrl.vracer.networks import make_actor_critic
+from navrl.vracer.loss import vracer_core
 from navrl.vracer.refer import vracer_terms
-from navrl.vracer.replay import ReFERReplayBuffer
 from navrl.vracer.stacked_adam import StackedAdam
 
 
@@ -63,20 +61,8 @@ def base_config(args, **overrides) -> SwimmerConfig:
 
 # ------------------------------------------------------------------------------------------------ 1. learner
 def single_learner(cfg: SwimmerConfig) -> VRACERTrainer:
-    """The learner `train(cfg)` builds (same factories and arguments), its memory warmed to N_min."""
-    task = NavigationConfig()
-    torch.manual_seed(cfg.seed)
-    probe = CylinderNavigationEnv(1, sensors=cfg.sensors)
-    ac = make_actor_critic(probe.swimmers.obs_dim, 1, **cfg.net_kwargs())
-    buffer = ReFERReplayBuffer(
-        capacity=cfg.memory_size, batch_size=cfg.batch_size, max_episode_steps=task.max_steps, gamma=cfg.gamma,
-        clip=cfg.c_max, anneal=cfg.anneal, tolerance=cfg.far_tolerance, eta=cfg.lr, value_network=ac.value,
-        obs_normalizer=ac.net.normalizer, seed=cfg.seed, compile=cfg.compile,
-    )
-    loss = VRACERLoss(ac.net, kl_direction=cfg.kl_direction, compile=cfg.compile)
-    optimizer = torch.optim.Adam(ac.net.parameters(), lr=cfg.lr, fused=True)
-    trainer = VRACERTrainer(None, buffer, loss, optimizer, frames_per_gradient_step=cfg.frames_per_gradient_step,
-                            warmup_frames=cfg.warmup_frames, lr_anneal=cfg.anneal, logger=None, log_interval=0)
+    """The learner `train(cfg)` builds (`make_learner`), its memory warmed to N_min."""
+    ac, trainer = make_learner(cfg, task_preset(cfg.task))
     collector = make_collector(cfg, ac.policy, seed=cfg.seed)
     for data in collector:
         if trainer.observe(data):
@@ -208,11 +194,12 @@ def bench_variants(args, st: MultiRunTrainer, k: int) -> dict:
         return {}
     learner = st.learner
     everyone = list(range(k))
-    eager, compiled = learner._eager, learner._compiled
-    if compiled is eager:  # the defaults say no compile: build the compiled kernels to compare
-        compiled = (torch.compile(learner_module.stacked_vracer_core),
-                    torch.compile(learner_module.arena_gather, options={"assert_indirect_indexing": False}),
-                    torch.compile(learner_module.arena_replay_update))
+    eager = (vracer_core, gather_minibatch, update_replayed_slots)
+    compiled = (learner.loss._compiled, *learner.arena._compiled)
+    if compiled[0] is None:  # the defaults say no compile: build the compiled kernels to compare
+        compiled = (torch.compile(vracer_core),
+                    torch.compile(gather_minibatch, options={"assert_indirect_indexing": False}),
+                    torch.compile(update_replayed_slots))
     fused_adam, foreach_adam = learner.optimizer, StackedAdam(learner.stack.parameters(), lr=learner.base_lr,
                                                               fused=False)
     bmm_compiled = torch.compile(baddbmm_core)
@@ -224,14 +211,19 @@ def bench_variants(args, st: MultiRunTrainer, k: int) -> dict:
         "compiled, baddbmm layers, fused Adam": ((bmm_compiled, compiled[1], compiled[2]), fused_adam),
         "eager, baddbmm layers, fused Adam": ((baddbmm_core, eager[1], eager[2]), fused_adam),
     }
-    learner._compiled_ready = True
+
+    def use(kernels, optimizer) -> None:  # benchmark-only: swap the loss's core and the arena's kernels
+        learner.loss._compiled, learner.arena._compiled = kernels[0], tuple(kernels[1:])
+        learner.loss._all_runs_seen = learner._compiled_ready = True
+        learner.optimizer = optimizer
+
     rounds: dict[str, list[float]] = {}
     for _ in range(args.rounds):
         for name, (kernels, optimizer) in variants.items():
-            learner._compiled, learner.optimizer = kernels, optimizer
+            use(kernels, optimizer)
             rounds.setdefault(name, []).append(time_calls(lambda: learner.step(everyone), args.steps,
                                                           args.warmup_steps))
-    learner._compiled, learner.optimizer = compiled, fused_adam
+    use(compiled, fused_adam)
     return {name: {"ms_per_stacked_step": 1e3 * min(v), "gradient_steps_per_s": k / min(v)}
             for name, v in rounds.items()}
 

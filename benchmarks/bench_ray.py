@@ -7,9 +7,9 @@ Why these numbers: with V-RACER the learner consumes F transitions per gradient 
 as soon as its collectors deliver more than F x (gradient steps/s); the README's scaling paragraph reasons from
 exactly these three measurements.
 
-Each collection row is the recipe's own collector (`navrl.experiment.config.make_collector`, the default `SwimmerConfig`:
-64 swimmers per worker, 256 transitions per batch) with the recipe's weight push after every batch, but no
-learner: transitions/s counts what reaches the driver over `--seconds` after a warm-up of a few batches
+Each collection row is the recipe's own collector (`navrl.experiment.factories.make_collector`, the default
+`SwimmerConfig`: 64 swimmers per worker, 256 transitions per batch) with the recipe's weight push after every
+batch, but no learner: transitions/s counts what reaches the driver over `--seconds` after a warm-up of a few batches
 (start-up of processes, actors and Ray itself excluded).  "sync ms" is the driver-side wall time of one
 `update_policy_weights_()` call (mean over the window).  The learner row times `VRACERTrainer.step` (B = 256)
 on a memory filled with collected episodes, eager unless `--compile`.  One local Ray instance, started after the
@@ -27,14 +27,11 @@ import time
 
 import torch
 
-from envs.navigation import CylinderNavigationEnv
-from navrl.backends.ray import ray_runtime, require_ray
+from envs.navigation import CylinderNavigationEnv, task_preset
+from navrl.backends.ray_runtime import ray_runtime, require_ray
 from navrl.experiment.config import SwimmerConfig
-from navrl.experiment.factories import make_collector
-from navrl.vracer.learner import VRACERTrainer
-from navrl.vracer.loss import VRACERLoss
+from navrl.experiment.factories import make_collector, make_learner
 from navrl.vracer.networks import make_actor_critic
-from navrl.vracer.replay import ReFERReplayBuffer
 
 WARMUP_BATCHES = 4
 
@@ -69,14 +66,8 @@ def collection_rate(cfg: SwimmerConfig, seconds: float) -> tuple[float, float, i
 
 def learner_rate(cfg: SwimmerConfig, seconds: float) -> float:
     """Gradient steps/s of the recipe's V-RACER step on a memory holding collected episodes."""
-    torch.manual_seed(0)
-    ac = make_actor_critic(CylinderNavigationEnv(1, sensors=cfg.sensors).swimmers.obs_dim, 1, **cfg.net_kwargs())
-    buffer = ReFERReplayBuffer(cfg.memory_size, batch_size=cfg.batch_size, max_episode_steps=400, gamma=cfg.gamma,
-                               clip=cfg.c_max, anneal=cfg.anneal, tolerance=cfg.far_tolerance, eta=cfg.lr,
-                               value_network=ac.value, obs_normalizer=ac.net.normalizer, compile=cfg.compile)
-    trainer = VRACERTrainer(None, buffer, VRACERLoss(ac.net, compile=cfg.compile),
-                            torch.optim.Adam(ac.net.parameters(), lr=cfg.lr, fused=True),
-                            frames_per_gradient_step=cfg.frames_per_gradient_step, warmup_frames=4096)
+    ac, trainer = make_learner(dataclasses.replace(cfg, seed=0, warmup_frames=4096), task_preset(cfg.task))
+    buffer = trainer.buffer
     collector = make_collector(dataclasses.replace(cfg, backend="local", workers=0), ac.policy, seed=0)
     try:
         for data in collector:

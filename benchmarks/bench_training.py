@@ -2,8 +2,8 @@
 
     python benchmarks/bench_training.py [--episodes 1500] [--sensors velocity] [--workers 0 1 2] [--profile]
 
-Each row is a real `navrl.experiment.single_run.train` run of the default `SwimmerConfig` (compiled learner, the recipe's
-collector) for a short episode budget, periodic evaluation off; transitions/s and gradient steps/s are measured
+Each row is a real `navrl.experiment.single_run.train` run of the default `SwimmerConfig` (compiled learner, the
+recipe's collector) for a short episode budget, periodic evaluation off; transitions/s and gradient steps/s are measured
 by the run itself over its whole loop (warm-up, compilation and collection included). `--profile` adds a cProfile
 breakdown of the in-process (0-worker) run: learner step parts, collection, logging.
 """

@@ -64,7 +64,7 @@ def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str):
     optimizer = torch.optim.Adam(ac.net.parameters(), lr=lr, fused=adam == "fused")
     if adam == "compiled":
         optimizer.step = torch.compile(optimizer.step)
-    trainer = VRACERTrainer(None, buffer, loss, optimizer, warmup_frames=0, log_interval=0)
+    trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0)
     return trainer.step
 
 

@@ -4,7 +4,8 @@
     python recipes/naive_sensitivity.py --episodes 2500 --out /tmp/naive  # quicker
 
 Evaluation only (no training): the naive heading atan2(Δy, Δx) on the common evaluation episodes, once per task
-variant (`navrl.experiment.sensitivity`).  Writes `<out>/naive_sensitivity.json`, `.csv` and `.png` and prints the table.
+variant (`navrl.experiment.sensitivity`).  Writes `<out>/naive_sensitivity.json`, `.csv` and `.png` and prints the
+table.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from envs.navigation.render import _plt
+from envs.navigation.render import pyplot
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.sensitivity import naive_sensitivity, sensitivity_variants
 
@@ -28,7 +29,7 @@ PUBLISHED, LETTER = (1.3, 0.4), 1.2
 
 def plot(rows: list[dict]):
     """One horizontal bar per row, grouped by factor, with the letter's and the published value marked."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(8.4, 0.34 * len(rows) + 1.4))
     factors = list(dict.fromkeys(r["factor"] for r in rows))
     colors = dict(zip(factors, ("#4a90c2", "#66a61e", "#e6ab02", "#7570b3"), strict=False))

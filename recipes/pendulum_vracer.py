@@ -11,7 +11,7 @@ import argparse
 
 import torch
 from torchrl.collectors import Collector
-from torchrl.envs import GymEnv
+from torchrl.envs import GymEnv, RewardSum, TransformedEnv
 from torchrl.record.loggers import CSVLogger
 
 from navrl.vracer.learner import VRACERTrainer, evaluate_policy
@@ -34,27 +34,25 @@ def main(argv=None) -> float:
     args = parser.parse_args(argv)
     torch.manual_seed(args.seed)
 
-    env = GymEnv("Pendulum-v1")
+    env = TransformedEnv(GymEnv("Pendulum-v1"), RewardSum())  # RewardSum: each episode's return, for the log
     env.set_seed(args.seed)
     actor_critic = make_actor_critic(3, 1, action_spec=env.action_spec, activation="tanh")
     buffer = ReFERReplayBuffer(args.memory, batch_size=256, max_episode_steps=200, gamma=args.gamma,
                                value_network=actor_critic.value, obs_normalizer=actor_critic.net.normalizer,
                                seed=args.seed, compile=args.compile)
-    loss = VRACERLoss(actor_critic.net, compile=args.compile)
+    loss = VRACERLoss(actor_critic.module, compile=args.compile)
     optimizer = torch.optim.Adam(actor_critic.net.parameters(), lr=args.lr, fused=True)
     collector = Collector(env, actor_critic.policy, frames_per_batch=200, total_frames=args.frames,
                           auto_register_policy_transforms=False)
     logger = CSVLogger("pendulum_vracer", log_dir=args.log_dir)
-    trainer = VRACERTrainer(collector, buffer, loss, optimizer, warmup_frames=args.warmup, logger=logger)
+    trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=args.warmup)  # F = 1 transition per step
 
-    for data in collector:
-        for _ in range(trainer.observe(data)):  # F = 1 observed transition per gradient step
-            trainer.step()
-        if trainer.history and trainer.frames % 10_000 == 0:
-            row = trainer.history[-1]
-            print(f"frames {trainer.frames:7d}  return {row.get('train/episode_return', float('nan')):8.1f}  "
-                  f"beta {row['refer/beta']:.3f}  far {row['refer/far_fraction_memory']:.3f}", flush=True)
+    history = trainer.train(collector, logger=logger, log_interval=1000, progress=True)
     collector.shutdown()
+    for row in history[9::10]:  # every 10,000 gradient steps
+        print(f"step {row['train/gradient_steps']:6d}  frames {row['train/frames']:7d}  return "
+              f"{row.get('train/episode_return', float('nan')):8.1f}  beta {row['refer/beta']:.3f}  "
+              f"far {row['refer/far_fraction_memory']:.3f}", flush=True)
 
     eval_env = GymEnv("Pendulum-v1")
     eval_env.set_seed(10_000 + args.seed)

@@ -27,7 +27,6 @@ from navrl.experiment.stacked_runs import check_stackable, train_many
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import ActorCriticNet
 from navrl.vracer.stacked_adam import StackedAdam
-from navrl.vracer.stacked_learner import stacked_vracer_core
 from navrl.vracer.stacked_net import StackedActorCritic
 
 TINY = dict(workers=0, envs_per_worker=16, frames_per_batch=128, warmup_frames=600, batch_size=64, memory_size=4096,
@@ -172,8 +171,8 @@ def test_stacked_adam_equals_independent_adams():
 
 
 def test_stacked_core_is_bitwise_the_single_loss():
-    """The premise of the exact comparisons: the vmapped network + V-RACER surrogate over [K, B] gives, slice by
-    slice, the losses and gradients `VRACERLoss` gives one run at a time."""
+    """The premise of the exact comparisons: the one `VRACERLoss` over K stacked networks ([K, B], vmap) gives,
+    slice by slice, the losses and gradients it gives one run at a time."""
     torch.manual_seed(1)
     K, B, d = 3, 64, 4
     nets = [ActorCriticNet(d, 1) for _ in range(K)]
@@ -183,8 +182,10 @@ def test_stacked_core_is_bitwise_the_single_loss():
     obs, action = torch.randn(K, B, d), torch.randn(K, B, 1)
     loc, scale, target = 0.1 * torch.randn(K, B, 1), torch.rand(K, B, 1) + 0.2, torch.randn(K, B)
     beta, c_max = torch.rand(K, 1), 1 + 4 * torch.rand(K, 1)
-    out = stacked_vracer_core(stack._batched, stack.params, stack.buffers, obs, action, loc, scale, target, beta,
-                              c_max, "behavior_current")
+    stacked = TensorDict({"observation": obs, "action": action, "loc": loc, "scale": scale, "retrace_target": target,
+                          "refer_beta": beta, "refer_c_max": c_max}, [K])
+    res_k = VRACERLoss(stack)(stacked)
+    out = (res_k["loss_policy"], res_k["loss_value"], res_k["loss_kl"])
     (out[0] + out[1] + out[2]).sum().backward()
     for k, net in enumerate(nets):
         td = {"observation": obs[k], "action": action[k], "loc": loc[k], "scale": scale[k],

@@ -20,16 +20,14 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs.navigation import CylinderNavigationEnv
-from navrl.backends.ray import RAY_INSTALL_HINT, CollectorWorkerError, RayRuntime, WorkerTag, run_on_ray
+from envs.navigation import task_preset
+from navrl.backends.ray_collectors import CollectorWorkerError, WorkerTag
+from navrl.backends.ray_runtime import RAY_INSTALL_HINT, RayRuntime
+from navrl.backends.ray_sweep import run_on_ray
 from navrl.experiment.checkpoint import load_checkpoint
 from navrl.experiment.config import SwimmerConfig, parse_args
-from navrl.experiment.factories import make_collector
+from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.single_run import train
-from navrl.vracer.learner import VRACERTrainer
-from navrl.vracer.loss import VRACERLoss
-from navrl.vracer.networks import make_actor_critic
-from navrl.vracer.replay import ReFERReplayBuffer
 
 ROOT = Path(__file__).resolve().parents[1]
 # 2 workers x 16 swimmers, 8 steps per batch; random-policy episodes last ~30 steps, so ~1 episode per batch/worker
@@ -130,7 +128,7 @@ def test_killed_worker_is_restarted_and_training_goes_on(tmp_path, caplog):
                         ray_max_restarts=3, **TINY)
     kill = {}
     thread = _kill_after_checkpoint(tmp_path / "restart" / "checkpoint.pt", "navrl/restart/g0/w0", 40, kill)
-    with caplog.at_level("WARNING", logger="navrl.backends.ray"):
+    with caplog.at_level("WARNING", logger="navrl.backends.ray_collectors"):
         summary = train(cfg)
     thread.join(timeout=5)
     assert kill.get("killed"), "the worker was not killed during the run"
@@ -146,13 +144,10 @@ def test_killed_worker_is_restarted_and_training_goes_on(tmp_path, caplog):
 def test_two_workers_fill_the_buffer_and_receive_weights(local_ray):
     """Train with 2 Ray workers: every stored episode is one worker's trajectory, both workers' reach the memory,
     and each batch after a weight push was acted with the pushed weights (recomputed here from its observations)."""
-    torch.manual_seed(0)
     cfg = SwimmerConfig(sensors="velocity", lr=1e-3, name="weights", backend="ray", **TINY)
-    ac = make_actor_critic(CylinderNavigationEnv(1, sensors=cfg.sensors).swimmers.obs_dim, 1, **cfg.net_kwargs())
-    buffer = ReFERReplayBuffer(10**5, batch_size=64, max_episode_steps=400, value_network=ac.value,
-                               obs_normalizer=ac.net.normalizer)
-    trainer = VRACERTrainer(None, buffer, VRACERLoss(ac.net), torch.optim.Adam(ac.net.parameters(), lr=cfg.lr),
-                            frames_per_gradient_step=4, warmup_frames=cfg.warmup_frames)
+    ac, trainer = make_learner(dataclasses.replace(cfg, memory_size=10**5, batch_size=64, frames_per_gradient_step=4,
+                                                   compile=False), task_preset(cfg.task))
+    buffer = trainer.buffer
     initial = TensorDict.from_module(ac.net).data.clone()
     pushed = {}  # worker -> the driver's weights at the last push to it
     batches, checked = [], 0

@@ -16,6 +16,10 @@ from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from envs import FlowField
+from navrl.experiment import study
+from navrl.experiment.config import EVAL_SEED
+from navrl.experiment.export import load_policy
+from navrl.experiment.wake_analysis import convection_speed
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
@@ -47,7 +51,7 @@ def test_minimal_study_writes_every_output(tmp_path):
     assert len(summary["runs"]) == 6 and {r["seed"] for r in summary["runs"]} == {0, 1}
     # machine-readable summary: JSON (strict: no NaN) and both CSV tables
     data = json.loads((out / "summary.json").read_text())
-    assert data["study"]["evaluation_seed"] == reproduce.EVAL_SEED and data["naive"]["episodes"] == 200
+    assert data["study"]["evaluation_seed"] == EVAL_SEED and data["naive"]["episodes"] == 200
     for row in data["runs"]:
         assert row["evaluation_episodes"] == 60 and row["training_episodes"] >= 40 and row["gradient_steps"] > 0
         assert 0.0 <= row["success_rate"] <= 1.0 and math.isclose(sum(row["outcomes"].values()), 1.0, rel_tol=1e-5)
@@ -69,7 +73,7 @@ def test_minimal_study_writes_every_output(tmp_path):
     episodes = np.load(out / "training_episodes.npz")
     for r in data["runs"]:
         assert episodes[f"{r['run']}/returns"].shape == (r["training_episodes"],)
-        assert reproduce.load_policy(out / "policies" / f"{r['run']}.pt")[1]["task_name"] == "letter"
+        assert load_policy(out / "policies" / f"{r['run']}.pt")[1]["task_name"] == "letter"
     with open(out / "periodic_evaluations.csv") as fh:
         evals = list(csv.DictReader(fh))
     assert {e["run"] for e in evals} == names and all(0 <= float(e["eval_success_rate"]) <= 1 for e in evals)
@@ -99,7 +103,7 @@ def test_convection_speed_of_a_travelling_street():
         return {"u": 1.0 - 0.3 * envelope, "v": envelope * torch.cos(2 * math.pi * t / period - k * x), "omega": omega}
 
     flow = FlowField.from_function(street, (-2.5, 14.5), (-6.5, 6.5), (209, 273), period, 48)
-    measured = reproduce.convection_speed(flow)
+    measured = convection_speed(flow)
     assert measured["phase_velocity"] == pytest.approx(speed, rel=0.01)
     assert measured["correlation"] == pytest.approx(speed, rel=0.03)
 
@@ -110,14 +114,14 @@ def test_options():
     args = reproduce.parse_args(["--seeds", "3", "--set", "lr=3e-4", "compile=false", "hidden=64,64"])
     assert args.seeds == 3 and args.episodes == reproduce.SwimmerConfig().episodes
     assert args.overrides == {"lr": 3e-4, "compile": False, "hidden": (64, 64)}
-    configs = reproduce.study_configs(args)
+    configs = study.study_configs(args)
     assert [c.seed for c in configs["velocity"]] == [0, 1, 2] and all(c.workers == 0 for c in configs["vorticity"])
     with pytest.raises(SystemExit):
         reproduce.parse_args(["--set", "no_such_field=1"])
     assert reproduce.parse_args(["--paper"]).overrides == reproduce.PAPER
     assert reproduce.parse_args(["--paper", "--set", "lr=2e-4"]).overrides["lr"] == 2e-4
     assert args.task == "letter" and all(c.task == "letter" for c in configs["velocity"])
-    published = reproduce.study_configs(reproduce.parse_args(["--task", "published"]))
+    published = study.study_configs(reproduce.parse_args(["--task", "published"]))
     assert {c.task for cfgs in published.values() for c in cfgs} == {"published"}
     with pytest.raises(SystemExit):
         reproduce.parse_args(["--task", "no_such_task"])

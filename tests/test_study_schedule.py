@@ -10,8 +10,8 @@ import torch
 
 from navrl.experiment.checkpoint import load_checkpoint
 from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.factories import observation_dim
 from navrl.experiment.schedule import estimated_steps, plan_processes, stack_cost, train_in_processes
-from navrl.experiment.stacked_runs import observation_dim
 
 SWIMMERS = ("flow_blind", "vorticity", "velocity")
 

@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -26,6 +27,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _setup(frames, warmup, frames_per_step=1.0, lr_anneal=5e-7, logger=None, seed=0):
+    """Network, memory, learner, and the generic loop over a Pendulum collector (call it to train)."""
     torch.manual_seed(seed)
     env = GymEnv("Pendulum-v1")
     env.set_seed(seed)
@@ -36,16 +38,15 @@ def _setup(frames, warmup, frames_per_step=1.0, lr_anneal=5e-7, logger=None, see
     optimizer = torch.optim.Adam(ac.net.parameters(), lr=1e-3)
     collector = Collector(env, ac.policy, frames_per_batch=100, total_frames=frames,
                           auto_register_policy_transforms=False)
-    trainer = VRACERTrainer(collector, buffer, loss, optimizer, warmup_frames=warmup,
-                            frames_per_gradient_step=frames_per_step, lr_anneal=lr_anneal, logger=logger,
-                            log_interval=100)
-    return ac, buffer, trainer
+    trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=warmup, frames_per_gradient_step=frames_per_step,
+                            lr_anneal=lr_anneal)
+    return ac, buffer, trainer, partial(trainer.train, collector, logger=logger, log_interval=100)
 
 
 def test_smoke_training_accounting_annealing_and_logging(tmp_path):
     logger = CSVLogger("smoke", log_dir=str(tmp_path))
-    ac, buffer, trainer = _setup(frames=1500, warmup=600, frames_per_step=2.0, lr_anneal=1e-3, logger=logger)
-    history = trainer.train()
+    ac, buffer, trainer, train = _setup(frames=1500, warmup=600, frames_per_step=2.0, lr_anneal=1e-3, logger=logger)
+    history = train()
     assert trainer.frames == 1500
     assert buffer.gradient_steps == (1500 - 600) // 2  # F = 2 observed transitions per gradient step
     k = buffer.gradient_steps - 1  # lr of the last step: lr / (1 + A k)
@@ -55,8 +56,8 @@ def test_smoke_training_accounting_annealing_and_logging(tmp_path):
     assert not torch.allclose(ac.net.normalizer.scale, torch.ones(3))
     assert buffer.storage.reward_scale != 1.0
     last = history[-1]
-    for key in ("refer/beta", "refer/c_max", "refer/far_fraction_memory", "train/importance_weight", "train/kl",
-                "train/loss_policy", "train/loss_value", "train/loss_kl", "train/policy_scale", "train/lr"):
+    for key in ("refer/beta", "refer/c_max", "refer/far_fraction_memory", "refer/importance_weight", "refer/kl",
+                "loss/loss_policy", "loss/loss_value", "loss/loss_kl", "refer/policy_scale", "train/lr"):
         assert math.isfinite(last[key]), key
     assert last["refer/c_max"] == pytest.approx(1 + 4 / (1 + 5e-7 * last["train/gradient_steps"]))
     beta_csv = tmp_path / "smoke" / "scalars" / "refer" / "beta.csv"
@@ -66,12 +67,12 @@ def test_smoke_training_accounting_annealing_and_logging(tmp_path):
 
 
 def test_trainer_checkpoint_round_trip(tmp_path):
-    ac, buffer, trainer = _setup(frames=1000, warmup=500)
-    trainer.train()
+    ac, buffer, trainer, train = _setup(frames=1000, warmup=500)
+    train()
     stream = io.BytesIO()
     torch.save(trainer.state_dict(), stream)
     stream.seek(0)
-    ac2, buffer2, trainer2 = _setup(frames=1000, warmup=500, seed=1)
+    ac2, buffer2, trainer2, _ = _setup(frames=1000, warmup=500, seed=1)
     trainer2.load_state_dict(torch.load(stream, weights_only=True))
     for p1, p2 in zip(ac.net.state_dict().values(), ac2.net.state_dict().values(), strict=True):
         assert torch.equal(p1, p2)
@@ -83,7 +84,7 @@ def test_trainer_checkpoint_round_trip(tmp_path):
 
 
 def test_evaluation_is_deterministic():
-    ac, _, _ = _setup(frames=100, warmup=100)
+    ac, _, _, _ = _setup(frames=100, warmup=100)
     env = GymEnv("Pendulum-v1")
     env.set_seed(5)
     first = evaluate_policy(env, ac.policy, episodes=2)

@@ -12,7 +12,13 @@ from .config import NavigationConfig
 SUCCESS_COLOR, FAILURE_COLOR = "#1a9641", "#d7191c"
 
 
-def _plt():
+def pyplot():
+    """`matplotlib.pyplot` on the non-interactive Agg backend: every figure of the project goes through here.
+
+    Why: the figures are written to files and TensorBoard from recipes, tests and spawned training processes, often
+    on machines without a display; choosing Agg before pyplot is first imported keeps any of them from trying to
+    open a window.  Imported on first call: importing the env does not import matplotlib.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -73,7 +79,7 @@ def plot_trajectories(
 
     trajectories: (T + 1, K, 2) positions, NaN after each episode's end (as `navrl.experiment.evaluation` returns them).
     """
-    plt = _plt()
+    plt = pyplot()
     trajectories = np.asarray(trajectories)
     success = np.asarray(success).astype(bool)
     fig = None
@@ -103,7 +109,7 @@ def render_frame(
     config: NavigationConfig = NavigationConfig(),
 ) -> np.ndarray:
     """One RGB frame (H, W, 3) of a swimmer's path so far over the flow at time t (gymnasium's render)."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4.5), dpi=80)
     draw_flow(ax, flow, t, config)
     ax.plot(path[:, 0], path[:, 1], "k-", lw=1.2)
@@ -133,7 +139,7 @@ def animate_rollout(
 
     trajectories: (T + 1, K, 2), NaN after each episode's end. MP4 needs ffmpeg on the PATH; GIF needs nothing.
     """
-    plt = _plt()
+    plt = pyplot()
     from matplotlib import animation
 
     out = Path(out)

@@ -12,9 +12,56 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import RewardSum, TransformedEnv
 
-from envs.navigation import CylinderNavigationEnv
+from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation.sensors import resolve_sensors
+from navrl.vracer.episode_storage import EpisodeStorage
+from navrl.vracer.learner import VRACERTrainer
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import ActorCritic, ObservationNormalizer, make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer
 
 from .config import SwimmerConfig
+
+__all__ = ["check_backend", "finished_episodes", "make_buffer", "make_collector", "make_env", "make_learner",
+           "make_network", "observation_dim"]
+
+
+def observation_dim(sensors: str) -> int:
+    """Size of the observation of a named sensor set (what the network's input and the memory rows hold)."""
+    return sum(s.dim for s in resolve_sensors(sensors))
+
+
+def make_network(cfg: SwimmerConfig, device: str | None = None) -> ActorCritic:
+    """The run's actor-critic, initialised from ``cfg.seed`` (the global torch RNG is seeded here, so the same
+    config gives the same weights wherever the run is built: alone, in a stack, in a benchmark)."""
+    torch.manual_seed(cfg.seed)
+    ac = make_actor_critic(observation_dim(cfg.sensors), 1, **cfg.net_kwargs())
+    ac.net.to(cfg.device if device is None else device)
+    return ac
+
+
+def make_buffer(cfg: SwimmerConfig, task: NavigationConfig, value_network, obs_normalizer: ObservationNormalizer,
+                compile: bool | None = None, storage_cls=EpisodeStorage) -> ReFERReplayBuffer:
+    """The run's ReF-ER memory: N = memory_size steps, B, gamma, ReF-ER's C, A, D and eta = lr, episodes of at
+    most the task's ``max_steps``; sampling seeded by ``cfg.seed``.  ``storage_cls``: e.g. a region of a stacked
+    runs' arena (`navrl.vracer.arena`)."""
+    return ReFERReplayBuffer(
+        capacity=cfg.memory_size, batch_size=cfg.batch_size, max_episode_steps=task.max_steps, gamma=cfg.gamma,
+        clip=cfg.c_max, anneal=cfg.anneal, tolerance=cfg.far_tolerance, eta=cfg.lr, value_network=value_network,
+        obs_normalizer=obs_normalizer, seed=cfg.seed, compile=cfg.compile if compile is None else compile,
+        storage_cls=storage_cls,
+    )
+
+
+def make_learner(cfg: SwimmerConfig, task: NavigationConfig) -> tuple[ActorCritic, VRACERTrainer]:
+    """A single run's network and learner: memory, loss, fused Adam (~30 % faster on CPU), F, N_min and A."""
+    ac = make_network(cfg)
+    buffer = make_buffer(cfg, task, ac.value, ac.net.normalizer)
+    loss = VRACERLoss(ac.module, kl_direction=cfg.kl_direction, compile=cfg.compile)
+    optimizer = torch.optim.Adam(ac.net.parameters(), lr=cfg.lr, fused=True)
+    trainer = VRACERTrainer(buffer, loss, optimizer, frames_per_gradient_step=cfg.frames_per_gradient_step,
+                            warmup_frames=cfg.warmup_frames, lr_anneal=cfg.anneal)
+    return ac, trainer
 
 
 def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu", task: str = "letter") -> TransformedEnv:
@@ -28,7 +75,7 @@ def check_backend(cfg: SwimmerConfig) -> None:
     if cfg.backend not in ("local", "ray"):
         raise ValueError(f"unknown backend {cfg.backend!r}: choose local or ray")
     if cfg.backend == "ray":
-        from .distributed import require_ray
+        from navrl.backends.ray_runtime import require_ray
 
         require_ray()
         if cfg.workers < 1:
@@ -42,7 +89,7 @@ def make_collector(cfg: SwimmerConfig, policy, seed: int):
     from torchrl.weight_update import SharedMemWeightSyncScheme
 
     if cfg.backend == "ray":
-        from .distributed import RayCollectorGroup
+        from navrl.backends.ray_collectors import RayCollectorGroup
 
         return RayCollectorGroup(partial(make_env, cfg.sensors, cfg.envs_per_worker, task=cfg.task), policy,
                                  num_workers=cfg.workers, frames_per_batch=cfg.frames_per_batch, seed=seed,

@@ -1,18 +1,40 @@
-"""Figures of trained swimmers: heading fields, training curves, trajectories (built on envs.navigation.render)."""
+"""Every figure of trained swimmers, built on the env's drawing (`envs.navigation.render`):
+
+* one run's, logged while it trains (`navrl.experiment.run`): heading field, training curve, evaluation paths;
+* runs compared from their TensorBoard files (`recipes/plot_runs.py`): learning curves;
+* the reproduction study's six, the ``fig_*`` functions (`recipes/reproduce.py`): (a) training curves, (b) success
+  rates beside the letter's and the published ones, (c) example trajectories, (d) heading fields, (e) a path in the
+  wake's moving frame, (f) periodic-evaluation curves.
+
+Each function returns its matplotlib figure (drawn on ``pyplot()``'s headless backend); the caller saves or logs it.
+"""
 
 from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from envs.navigation import CylinderNavigationEnv
-from envs.navigation.render import _plt, draw_flow, plot_trajectories
+from envs.flow import FlowField
+from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, draw_flow, plot_trajectories, pyplot
 
 from .evaluation import EvaluationResult
+from .monitor import EpisodeRecord
+from .published_results import LABELS, LETTER, PUBLISHED
+from .wake_analysis import WAKE_BAND
 
-__all__ = ["heading_field", "plot_heading_field", "plot_training_curve", "plot_evaluation"]
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["fig_evaluation_curves", "fig_heading_fields", "fig_success_rates", "fig_training_curves",
+           "fig_trajectories", "fig_wake_frame", "heading_field", "plot_evaluation", "plot_heading_field",
+           "plot_learning_curves", "plot_training_curve", "read_scalars"]
 
 
 @torch.no_grad()
@@ -49,7 +71,7 @@ def heading_field(
 def plot_heading_field(policy, sensors: str, title: str | None = None, target=(5.0, 2.05), t: float = 0.0, ax=None,
                        env_kwargs: dict | None = None):
     """Arrows of the mean heading over the vorticity field at time t, for a fixed target (the letter's Fig. 5)."""
-    plt = _plt()
+    plt = pyplot()
     xx, yy, theta = heading_field(policy, sensors, target, t, env_kwargs=env_kwargs)
     env = CylinderNavigationEnv(1, sensors=sensors, **(env_kwargs or {}))
     fig = None
@@ -64,7 +86,7 @@ def plot_heading_field(policy, sensors: str, title: str | None = None, target=(5
 
 def plot_training_curve(returns: torch.Tensor, average: torch.Tensor, title: str = "", ax=None):
     """Cumulative reward per training episode (points) and its moving average (line), as in the letter's Fig. 2."""
-    plt = _plt()
+    plt = pyplot()
     fig = None
     if ax is None:
         fig, ax = plt.subplots(figsize=(7, 3.8))
@@ -102,7 +124,7 @@ def read_scalars(logdir: str, tag: str) -> tuple[np.ndarray, np.ndarray]:
 def plot_learning_curves(runs: dict[str, str], tags: tuple[str, ...] = ("train/success_rate_avg201",
                                                                           "eval/success_rate")):
     """Several runs' curves side by side, one panel per tag, read back from their TensorBoard event files."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(tags), figsize=(5.5 * len(tags), 3.8), squeeze=False)
     for ax, tag in zip(axes[0], tags, strict=True):
         for label, logdir in runs.items():
@@ -112,5 +134,145 @@ def plot_learning_curves(runs: dict[str, str], tags: tuple[str, ...] = ("train/s
         ax.set_title(tag)
         ax.grid(alpha=0.3)
     axes[0][0].legend()
+    fig.tight_layout()
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------------- the study
+def fig_training_curves(records: dict[str, list[tuple[int, torch.Tensor]]]) -> Figure:
+    """(a) cumulative reward per training episode (points) and the 201-episode moving average, per swimmer."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(records), figsize=(5.2 * len(records), 3.9), squeeze=False, sharey=True)
+    colors = plt.get_cmap("tab10").colors
+    avg = EpisodeRecord(window=201)
+    for ax, (swimmer, runs) in zip(axes[0], records.items(), strict=True):
+        for i, (seed, returns) in enumerate(runs):
+            idx = np.arange(1, len(returns) + 1)
+            ax.plot(idx, returns.numpy(), ".", ms=0.8, alpha=0.25, color=colors[i % 10], rasterized=True)
+            ax.plot(idx, avg.moving_average(returns).numpy(), "-", lw=1.4, color=colors[i % 10],
+                    label=f"seed {seed}")
+        ax.set_title(f"{LABELS[swimmer]} swimmer")
+        ax.set_xlabel("training episode")
+        ax.axhline(0.0, color="0.6", lw=0.6)
+    axes[0][0].set_ylabel("cumulative reward per episode")
+    fig.suptitle("points: each training episode; lines: 201-episode moving average", fontsize=9, y=0.99)
+    axes[0][-1].legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def fig_evaluation_curves(curves: dict[str, list[tuple[int, list[tuple[int, float]]]]],
+                          final: dict[str, dict]) -> Figure:
+    """(f) the periodic deterministic evaluation's success rate against training episodes, every seed, with the
+    published mean ± std as a band: is a swimmer still improving at the end of its budget?"""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(curves), figsize=(5.2 * len(curves), 3.6), squeeze=False, sharey=True)
+    colors = plt.get_cmap("tab10").colors
+    for ax, (swimmer, runs) in zip(axes[0], curves.items(), strict=True):
+        mean, std = PUBLISHED[swimmer]
+        ax.axhspan(mean - std, mean + std, color="#d95f02", alpha=0.15, label=f"published {mean:g} ± {std:g} %")
+        for i, (seed, points) in enumerate(runs):
+            if points:
+                steps, values = zip(*points, strict=True)
+                ax.plot(steps, [100 * v for v in values], "o-", ms=3, lw=1.1, color=colors[i % 10],
+                        label=f"seed {seed}")
+        ax.axhline(100 * final[swimmer]["success_mean"], color="k", ls="--", lw=0.9, label="ours, final mean")
+        ax.set_title(f"{LABELS[swimmer]} swimmer")
+        ax.set_xlabel("training episode")
+        ax.set_ylim(0, 101)
+    axes[0][0].set_ylabel("periodic evaluation success (%)")
+    axes[0][-1].legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def fig_success_rates(table: dict[str, dict]) -> Figure:
+    """(b) success rate: ours (mean ± one std over seeds) as bars, the letter's values and the published ones
+    (mean ± std over its 5 trainings) overlaid."""
+    plt = pyplot()
+    names = list(table)
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    xs = np.arange(len(names))
+    means = [100 * table[n]["success_mean"] for n in names]
+    stds = [100 * (table[n]["success_std"] or 0.0) for n in names]
+    bars = ax.bar(xs, means, yerr=stds, capsize=5, color="#4a90c2", label="ours (mean ± std over seeds)")
+    ax.plot(xs - 0.12, [LETTER[n][0] for n in names], "D", color="k", ms=6, label="letter")
+    ax.errorbar(xs + 0.12, [PUBLISHED[n][0] for n in names], yerr=[PUBLISHED[n][1] for n in names], fmt="o",
+                color="#d95f02", ms=6, capsize=4, label="published (mean ± std)")
+    for x, n, b in zip(xs, names, bars, strict=True):
+        ax.annotate(f"{100 * table[n]['success_mean']:.1f} %", (x, b.get_height()), textcoords="offset points",
+                    xytext=(0, 4 + 0.0), ha="center", fontsize=8)
+    ax.set_xticks(xs, [f"{LABELS[n]}\n(published {PUBLISHED[n][0]:g} ± {PUBLISHED[n][1]:g})" for n in names],
+                  fontsize=8)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(loc="upper left")
+    ax.set_title("success over the evaluation episodes")
+    fig.tight_layout()
+    return fig
+
+
+def fig_trajectories(results: dict[str, tuple[EvaluationResult, str]], flow: FlowField,
+                     task: NavigationConfig) -> Figure:
+    """(c) 30 example trajectories per swimmer over the vorticity field, green success, red failure."""
+    plt = pyplot()
+    n = len(results)
+    cols = min(n, 2)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 5.0 * rows), squeeze=False)
+    for ax, (name, (res, note)) in zip(axes.flat, results.items(), strict=False):
+        k = min(30, res.trajectories.shape[1])
+        plot_trajectories(flow, res.trajectories[:, :k].numpy(), res.success[:k].numpy(), res.target[:k].numpy(),
+                          0.0, task, ax=ax, title=f"{LABELS[name]}: {res.success_rate:.1%} success {note}")
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    return fig
+
+
+def fig_heading_fields(policies: dict[str, tuple[TensorDictModuleBase, str]],
+                       target: tuple[float, float] = (5.0, 2.05), t: float = 0.0) -> Figure:
+    """(d) each policy's mean heading over the domain, for one fixed target at one instant."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(policies), figsize=(6.0 * len(policies), 4.8), squeeze=False)
+    for ax, (name, (policy, note)) in zip(axes[0], policies.items(), strict=True):
+        plot_heading_field(policy, name, title=f"{LABELS[name]} {note}, target {target}, t = {t:g}",
+                           target=target, t=t, ax=ax)
+    fig.tight_layout()
+    return fig
+
+
+def fig_wake_frame(path: dict[str, np.ndarray], flow: FlowField, task: NavigationConfig, speed: float,
+                   band: float = WAKE_BAND) -> Figure:
+    """(e) one velocity-swimmer trajectory in the lab frame, and its segment inside the wake (|y| < band) in the
+    frame moving downstream at the street's convection speed, over the flow at the segment's middle time."""
+    plt = pyplot()
+    pos, heading, times = path["position"], path["heading"], path["time"]
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13.0, 5.2))
+    draw_flow(ax0, flow, float(times[0]), task)
+    color = SUCCESS_COLOR if path["success"] else FAILURE_COLOR
+    ax0.plot(pos[:, 0], pos[:, 1], "-", color=color, lw=1.4)
+    ax0.quiver(pos[:-1, 0], pos[:-1, 1], np.cos(heading), np.sin(heading), angles="xy", scale=30, width=0.003,
+               color="k")
+    ax0.set_title(f"(A) velocity swimmer, lab frame, over ω at its start (t = {times[0]:.1f})")
+    inside = np.abs(pos[:-1, 1]) < band
+    if inside.any():
+        first, last = int(np.argmax(inside)), len(inside) - 1 - int(np.argmax(inside[::-1]))
+    else:
+        first, last = 0, len(inside) - 1
+    seg = slice(first, last + 1)
+    t_ref = float(times[(first + last) // 2])
+    shifted = pos[seg].copy()
+    shifted[:, 0] -= speed * (times[seg] - t_ref)
+    draw_flow(ax1, flow, t_ref, task, alpha=0.75)
+    xg, yg = flow.x_grid().numpy(), flow.y_grid().numpy()
+    u = flow.snapshot("u", t_ref).cpu().numpy() - speed
+    v = flow.snapshot("v", t_ref).cpu().numpy()
+    ax1.streamplot(xg, yg, u, v, color="0.35", linewidth=0.5, density=1.4, arrowsize=0.6)
+    ax1.plot(shifted[:, 0], shifted[:, 1], "-", color=color, lw=1.6)
+    ax1.quiver(shifted[:, 0], shifted[:, 1], np.cos(heading[seg]), np.sin(heading[seg]), angles="xy", scale=30,
+               width=0.003, color="k")
+    ax1.set_title(f"(B) its wake segment in the frame moving at U_c = {speed:.2f} U∞\n(flow at t = {t_ref:.1f}; "
+                  "streamlines of u − U_c, v)", fontsize=10)
     fig.tight_layout()
     return fig

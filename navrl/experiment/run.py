@@ -1,19 +1,174 @@
-"""One run's life: its directory, config file, logger, episode record, evaluation and checkpoint schedule, and the
-outputs it ends with.  A single run, a stack of runs and a Ray task all go through `Run`.
+"""One run's life on disk, the same for a single run, a run inside a stack and a Ray task: `Run`.
+
+A run owns its directory (``<out_dir>/<name>``: ``config.json``, ``checkpoint.pt``, ``policy.pt``,
+``summary.json``, figures), its TensorBoard writer, the record of every finished training episode, and the
+schedule of its periodic evaluations and checkpoints.  What trains it (one learner or a stacked one) hands it the
+network, the learner's state and the RNG state to save, and the numbers for its summary.
 """
 
 from __future__ import annotations
 
+import json
+import time
+from collections.abc import Mapping
+from dataclasses import asdict
 from pathlib import Path
 
 from tensordict import TensorDictBase
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_record
 
+from .checkpoint import load_checkpoint, save_checkpoint
 from .config import EVAL_SEED, SwimmerConfig
 from .evaluation import evaluate
+from .export import export_policy, policy_payload
+from .factories import finished_episodes
 from .figures import plot_evaluation, plot_heading_field, plot_training_curve
-from .monitor import EpisodeRecord
+from .monitor import EpisodeRecord, ResumableTensorboardLogger
+
+__all__ = ["RESUME_SEED_STRIDE", "Run", "check_resumed_task", "summary_text"]
+
+#: a resumed run's collectors are seeded ``seed + RESUME_SEED_STRIDE * resumes``: it does not replay old episodes
+RESUME_SEED_STRIDE = 7919
+
+
+class Run:
+    """Directory, config file, logger, episode record, evaluation/checkpoint schedule, save / resume / finish.
+
+    Life: ``Run(cfg, task)`` (refuses a directory holding another run unless ``cfg.resume``) → ``resume_state()``
+    (the checkpoint to continue from, or None) → ``open()`` → per collected batch ``record_batch(data)``, then
+    ``after_batch(...)`` → ``finish(...)``.
+    """
+
+    def __init__(self, cfg: SwimmerConfig, task: NavigationConfig):
+        self.cfg, self.task = cfg, task
+        self.dir = Path(cfg.out_dir) / cfg.run_name
+        self.ckpt_path = self.dir / "checkpoint.pt"
+        if self.dir.exists() and any(self.dir.iterdir()) and not cfg.resume:
+            raise FileExistsError(f"{self.dir} holds a run; pass --resume to continue it or --name to start another")
+        self.record = EpisodeRecord(window=201)
+        self.resumes = 0
+        self.logger: ResumableTensorboardLogger | None = None
+        self.eval_env: CylinderNavigationEnv | None = None
+        self.next_eval = self.next_ckpt = 0
+        self._logged_until = 0
+        self.t0 = time.perf_counter()
+
+    # -- start ----------------------------------------------------------------------------------------------
+    def resume_state(self) -> dict | None:
+        """The checkpoint to continue from (``cfg.resume`` and one exists; its task checked), with the episode
+        record restored and the resume counted; None for a fresh run.  The caller restores its learner from it."""
+        if not (self.cfg.resume and self.ckpt_path.exists()):
+            return None
+        state = load_checkpoint(self.ckpt_path, kind="training")
+        check_resumed_task(state, self.cfg, self.ckpt_path)
+        self.record.load_state_dict(state["record"])
+        self.resumes = int(state["resumes"]) + 1
+        return state
+
+    @property
+    def collector_seed(self) -> int:
+        """Seed of the run's collector envs: a resumed run does not replay the episodes it already had."""
+        return self.cfg.seed + RESUME_SEED_STRIDE * self.resumes
+
+    def open(self) -> None:
+        """Directory, ``config.json`` (fresh runs), the logger (a resumed run drops what was logged after its
+        checkpoint), the evaluation env and the next evaluation and checkpoint."""
+        cfg = self.cfg
+        self.dir.mkdir(parents=True, exist_ok=True)
+        start = self.record.count
+        self.logger = ResumableTensorboardLogger(cfg.run_name, log_dir=cfg.out_dir + "/tensorboard",
+                                                 purge_step=start + 1 if self.resumes else None)
+        if not self.resumes:
+            (self.dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+        self.eval_env = CylinderNavigationEnv(cfg.eval_episodes, sensors=cfg.sensors, device=cfg.device,
+                                              config=self.task)
+        self.next_eval = (start // cfg.eval_every + 1) * cfg.eval_every
+        self.next_ckpt = (start // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        self.t0 = time.perf_counter()
+
+    # -- per batch ------------------------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        """The run reached its episode budget."""
+        return self.record.count >= self.cfg.episodes
+
+    def record_batch(self, data: TensorDictBase) -> int:
+        """Record the episodes that ended in a collected batch; returns how many."""
+        self._logged_until = self.record.count
+        return self.record.add(**finished_episodes(data))
+
+    def log_diagnostics(self, scalars: Mapping[str, float]) -> None:
+        """Scalars of the last gradient step (``navrl.vracer.learner.step_diagnostics`` and throughput), on the
+        episode axis like every scalar of a run."""
+        for k, v in scalars.items():
+            self.logger.log_scalar(k, v, step=self.record.count)
+
+    def after_batch(self, policy, save) -> None:
+        """Log the batch's episodes, then the periodic evaluation and checkpoint when due (``save()``: write the
+        checkpoint, e.g. ``lambda: run.save(...)``)."""
+        self.record.log(self.logger, since=self._logged_until)
+        if self.record.count >= self.next_eval:
+            self.periodic_evaluation(policy)
+            self.next_eval += self.cfg.eval_every
+        if self.record.count >= self.next_ckpt:
+            save()
+            self.next_ckpt += self.cfg.checkpoint_every
+
+    def periodic_evaluation(self, policy) -> dict:
+        """Deterministic evaluation on the common evaluation episodes, logged as scalars and two figures."""
+        cfg, step = self.cfg, self.record.count
+        res = evaluate(self.eval_env, policy, cfg.eval_episodes, seed=EVAL_SEED)
+        tt = res.trip_time_stats()
+        self.logger.log_scalar("eval/success_rate", res.success_rate, step=step)
+        self.logger.log_scalar("eval/trip_time_mean", tt["mean"] if res.success.any() else 0.0, step=step)
+        for k, v in res.failure_breakdown().items():
+            self.logger.log_scalar(f"eval/outcome_{k}", v, step=step)
+        self.logger.log_figure("eval/trajectories", plot_evaluation(res, self.eval_env.flow, self.task), step=step)
+        self.logger.log_figure("eval/heading_field", plot_heading_field(policy, cfg.sensors), step=step)
+        return res.summary()
+
+    # -- save and finish ------------------------------------------------------------------------------------
+    def save(self, net, learner_state: dict, rng: dict, **extra) -> None:
+        """Write the checkpoint: the policy (network + what rebuilds it), the learner's state, the episode
+        record, the RNG state, the resume count and the config."""
+        cfg = self.cfg
+        save_checkpoint(self.ckpt_path, {
+            "policy": policy_payload(net, cfg.net_kwargs(), cfg.sensors, self.task), "trainer": learner_state,
+            "record": self.record.state_dict(), "rng": rng, "resumes": self.resumes, "config": asdict(cfg), **extra,
+        }, kind="training")
+
+    def finish(self, save, net, policy, frames: int, gradient_steps: int, frames0: int, steps0: int,
+               **extra) -> dict:
+        """What every run ends with: its last checkpoint (``save()``), ``policy.pt``, the deterministic evaluation
+        on the common evaluation episodes, ``training_curve.png``, ``trajectories.png``, the ``final/success_rate``
+        scalar and ``summary.json``; returns the summary (``extra``: entries added to it).  The session's wall
+        time runs from ``t0`` (set by ``open``, or by the caller when its loop starts) to this call."""
+        import matplotlib.pyplot as plt
+
+        cfg, task = self.cfg, self.task
+        wall = time.perf_counter() - self.t0
+        save()
+        export_policy(self.dir / "policy.pt", net, cfg.net_kwargs(), cfg.sensors, task)
+        env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
+        res = evaluate(env, policy, cfg.final_eval_episodes, seed=EVAL_SEED)
+        returns = self.record.column("returns")
+        for fig, name in ((plot_training_curve(returns, self.record.moving_average(returns),
+                                               title=f"{cfg.sensors} swimmer, seed {cfg.seed}"), "training_curve.png"),
+                          (plot_evaluation(res, env.flow, task), "trajectories.png")):
+            fig.savefig(self.dir / name, dpi=110)
+            plt.close(fig)
+        self.logger.log_scalar("final/success_rate", res.success_rate, step=self.record.count)
+        summary = {
+            "run": cfg.run_name, "sensors": cfg.sensors, "task": task_record(task), "seed": cfg.seed,
+            "episodes": self.record.count, "frames": frames, "gradient_steps": gradient_steps,
+            "wall_seconds_this_session": wall, "frames_per_second": (frames - frames0) / wall,
+            "gradient_steps_per_second": (gradient_steps - steps0) / wall, "resumes": self.resumes,
+            "backend": cfg.backend, **extra, "evaluation": res.summary(),
+        }
+        (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        self.logger.experiment.flush()
+        return summary
 
 
 def check_resumed_task(state: dict, cfg: SwimmerConfig, path: Path) -> None:
@@ -22,24 +177,6 @@ def check_resumed_task(state: dict, cfg: SwimmerConfig, path: Path) -> None:
     if was != cfg.task:
         raise ValueError(f"{path} was trained on the {was!r} task; resume it with --task {was} (or start a new run "
                          f"with --name for the {cfg.task!r} task)")
-
-
-def final_evaluation(cfg: SwimmerConfig, run_dir: Path, policy, record: EpisodeRecord, logger,
-                     task: NavigationConfig):
-    """What every run ends with (single and stacked, `navrl.multirun`): the deterministic evaluation on the
-    common evaluation episodes, `training_curve.png`, `trajectories.png` and the `final/success_rate` scalar."""
-    import matplotlib.pyplot as plt
-
-    env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
-    res = evaluate(env, policy, cfg.final_eval_episodes, seed=EVAL_SEED)
-    returns = record.column("returns")
-    for fig, name in ((plot_training_curve(returns, record.moving_average(returns),
-                                           title=f"{cfg.sensors} swimmer, seed {cfg.seed}"), "training_curve.png"),
-                      (plot_evaluation(res, env.flow, task), "trajectories.png")):
-        fig.savefig(run_dir / name, dpi=110)
-        plt.close(fig)
-    logger.log_scalar("final/success_rate", res.success_rate, step=record.count)
-    return res
 
 
 def summary_text(summary: dict, run_dir: Path) -> str:
@@ -55,36 +192,3 @@ def summary_text(summary: dict, run_dir: Path) -> str:
             f"deterministic evaluation, {ev['episodes']} episodes: success {ev['success_rate']:.1%} ({trip}); "
             f"{outcomes}\n"
             f"wrote {run_dir}/ (checkpoint.pt, policy.pt, summary.json, training_curve.png, trajectories.png)")
-
-
-def log_periodic_evaluation(logger, env: CylinderNavigationEnv, policy, sensors: str, episodes: int,
-                            task: NavigationConfig, step: int) -> dict:
-    """Deterministic evaluation on the common evaluation episodes, logged as scalars and two figures (shared by
-    the single and the stacked runs, `navrl.multirun`)."""
-    res = evaluate(env, policy, episodes, seed=EVAL_SEED)
-    tt = res.trip_time_stats()
-    logger.log_scalar("eval/success_rate", res.success_rate, step=step)
-    logger.log_scalar("eval/trip_time_mean", tt["mean"] if res.success.any() else 0.0, step=step)
-    for k, v in res.failure_breakdown().items():
-        logger.log_scalar(f"eval/outcome_{k}", v, step=step)
-    logger.log_figure("eval/trajectories", plot_evaluation(res, env.flow, task), step=step)
-    logger.log_figure("eval/heading_field", plot_heading_field(policy, sensors), step=step)
-    return res.summary()
-
-
-def log_diagnostics(logger, trainer: VRACERTrainer, out: TensorDictBase, step: int, frames_per_s: float,
-                    steps_per_s: float) -> None:
-    """Losses and the ReF-ER state of the last gradient step, and throughput."""
-    buffer = trainer.buffer
-    scalars = {f"loss/{k}": float(v.detach()) for k, v in out.items() if k.startswith("loss_")}
-    for key in ("importance_weight", "far_fraction", "kl", "value_error", "policy_scale"):
-        if key in out.keys():
-            scalars[f"refer/{key}"] = float(out[key])
-    scalars.update({
-        "refer/beta": buffer.beta, "refer/c_max": buffer.c_max, "refer/far_fraction_memory": buffer.far_fraction,
-        "train/lr": trainer.optimizer.param_groups[0]["lr"], "train/gradient_steps": trainer.steps_done,
-        "train/frames": trainer.frames, "speed/env_frames_per_s": frames_per_s,
-        "speed/gradient_steps_per_s": steps_per_s,
-    })
-    for k, v in scalars.items():
-        logger.log_scalar(k, v, step=step)

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 from navrl.experiment.config import SwimmerConfig
 
-from .stacked_runs import observation_dim, train_many
+from .factories import observation_dim
+from .stacked_runs import train_many
 
 __all__ = ["STEP_COST_MS", "TRANSITIONS_PER_EPISODE", "ProcessPlan", "estimated_steps", "plan_processes",
            "stack_cost", "train_in_processes"]

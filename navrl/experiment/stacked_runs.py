@@ -1,6 +1,7 @@
 """Train K runs in one process: `train_many(configs)` is `train(cfg)` for each config, stacked.
 
-Read it beside `navrl.experiment.single_run.train`; the story is the same and every piece that can be is the same object:
+Read it beside `navrl.experiment.single_run.train`: the story is the same and every piece that can be is the same object
+(the factories, the `Run` lifecycle, the loss, the memory and its kernels):
 
 * each run keeps its own env and in-process TorchRL `Collector` (seeded as its single run), its own
   `ReFERReplayBuffer` (sampler generator, reward scale, normaliser statistics, beta, c_max, far fraction), its
@@ -19,10 +20,9 @@ single run's checkpoint resumes inside a stack.
 from __future__ import annotations
 
 import dataclasses
-import json
 import random
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 
@@ -30,24 +30,18 @@ import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_preset, task_record
-from envs.navigation.sensors import resolve_sensors
-from navrl.experiment.checkpoint import load_checkpoint, save_checkpoint
+from envs.navigation import task_preset
 from navrl.experiment.config import SwimmerConfig
-from navrl.experiment.export import export_policy, policy_payload
-from navrl.experiment.factories import finished_episodes, make_collector
-from navrl.experiment.monitor import EpisodeRecord, ResumableTensorboardLogger
-from navrl.experiment.run import check_resumed_task, final_evaluation, log_periodic_evaluation
+from navrl.experiment.factories import make_buffer, make_collector, make_network, observation_dim
+from navrl.experiment.run import Run
 from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
-from navrl.vracer.learner import gradient_steps_owed
+from navrl.vracer.learner import gradient_steps_owed, step_diagnostics
 from navrl.vracer.loss import VRACERLoss
-from navrl.vracer.networks import actor_critic_modules, make_actor_critic
+from navrl.vracer.networks import actor_critic_modules
 from navrl.vracer.replay import ReFERReplayBuffer
 from navrl.vracer.stacked_learner import StackedVRACER
-from navrl.vracer.stacked_net import StackedActorCritic
 
-__all__ = ["PER_RUN_FIELDS", "MultiRunTrainer", "RunRNG", "check_stackable", "configs_for_seeds", "observation_dim",
-           "train_many"]
+__all__ = ["PER_RUN_FIELDS", "MultiRunTrainer", "RunRNG", "check_stackable", "configs_for_seeds", "train_many"]
 
 #: config fields that may differ between stacked runs; every other field (network, every learner
 #: hyper-parameter, collection sizes) must be equal, since the runs share one stacked network and learner step.
@@ -55,11 +49,6 @@ __all__ = ["PER_RUN_FIELDS", "MultiRunTrainer", "RunRNG", "check_stackable", "co
 #: each run has its own env and collector and the network and memories only see the size
 PER_RUN_FIELDS = frozenset({"seed", "episodes", "name", "out_dir", "resume", "eval_every", "eval_episodes",
                             "final_eval_episodes", "checkpoint_every", "progress", "sensors"})
-
-
-def observation_dim(sensors: str) -> int:
-    """Size of the observation of a named sensor set (what the network's input and the memory rows hold)."""
-    return sum(s.dim for s in resolve_sensors(sensors))
 
 
 def check_stackable(configs: list[SwimmerConfig]) -> None:
@@ -104,38 +93,35 @@ class RunRNG:
         torch.set_rng_state(self._outer)
 
 
-@dataclass
-class _Run:
-    """Everything one stacked run owns (what `train` keeps in local variables)."""
 
-    cfg: SwimmerConfig
+@dataclass
+class _Stacked:
+    """What one run of a stack keeps besides its `Run` (what `train` keeps in local variables)."""
+
+    run: Run
     index: int
-    run_dir: Path
     rng: RunRNG
-    resumes: int = 0
-    diagnostics_logged: bool = False  # the first step's diagnostics are logged at once, as in `train`
-    buffer: ReFERReplayBuffer | None = None
-    policy: object = None
+    buffer: ReFERReplayBuffer
+    policy: object
     collector: object = None
     iterator: object = None
-    record: EpisodeRecord = field(default_factory=lambda: EpisodeRecord(window=201))
-    logger: ResumableTensorboardLogger | None = None
-    eval_env: CylinderNavigationEnv | None = None
     frames: int = 0
     steps_done: int = 0
     frames0: int = 0
     steps0: int = 0
     owed: int = 0
-    logged_until: int = 0
-    next_eval: int = 0
-    next_ckpt: int = 0
-    last: tuple[dict, int] | None = None
+    diagnostics_logged: bool = False  # the first step's diagnostics are logged at once, as in `train`
+    last: tuple[TensorDictBase, int] | None = None
     finished: bool = False
     summary: dict | None = None
 
     @property
-    def ckpt_path(self) -> Path:
-        return self.run_dir / "checkpoint.pt"
+    def cfg(self) -> SwimmerConfig:
+        return self.run.cfg
+
+    @property
+    def record(self):
+        return self.run.record
 
 
 def train_many(configs: list[SwimmerConfig], progress: bool | None = None, position: int = 0) -> list[dict]:
@@ -165,62 +151,44 @@ class MultiRunTrainer:
         self.show = any(c.progress for c in configs) if progress is None else progress
         self.position = position
 
-        # 1. each run's network, initialised from its seed exactly as `train` does, then stacked
-        self.runs: list[_Run] = []
-        nets = []
-        for k, cfg in enumerate(configs):
-            run_dir = Path(cfg.out_dir) / cfg.run_name
-            if run_dir.exists() and any(run_dir.iterdir()) and not cfg.resume:
-                raise FileExistsError(f"{run_dir} holds a run; pass resume=True to continue it or another name")
-            torch.manual_seed(cfg.seed)
-            probe = CylinderNavigationEnv(1, sensors=cfg.sensors)
-            ac = make_actor_critic(probe.swimmers.obs_dim, 1, **cfg.net_kwargs())
-            nets.append(ac.net.to(cfg.device))
-            self.runs.append(_Run(cfg, k, run_dir, RunRNG(torch.get_rng_state())))
+        # 1. each run's network, initialised from its seed exactly as `train` does; each run's RNG stream
+        #    continues from there (what `train` draws after building its network)
+        runs = [Run(cfg, task) for cfg in configs]  # each refuses a directory holding another run
+        nets, streams = [], []
+        for cfg in configs:
+            nets.append(make_network(cfg).module)
+            streams.append(RunRNG(torch.get_rng_state()))
         torch.set_rng_state(self._outer_rng)
-        self.stack = stack = StackedActorCritic(nets)
-        self.arena = arena = MemoryArena(len(self.runs))
-
-        # 2. each run's memory (in the arena) and acting views; 3. the stacked learner
-        for r in self.runs:
-            cfg, k = r.cfg, r.index
-            r.policy, value = actor_critic_modules(stack.run_view(k))
-            r.buffer = ReFERReplayBuffer(
-                capacity=cfg.memory_size, batch_size=cfg.batch_size, max_episode_steps=task.max_steps,
-                gamma=cfg.gamma, clip=cfg.c_max, anneal=cfg.anneal, tolerance=cfg.far_tolerance, eta=cfg.lr,
-                value_network=value, obs_normalizer=stack.normalizer(k), seed=cfg.seed, compile=False,
-                storage_cls=partial(ArenaEpisodeStorage, arena=arena, run=k),
-            )
-        self.learner = StackedVRACER(stack, [r.buffer for r in self.runs], arena, batch_size=cfg0.batch_size,
-                                     lr=cfg0.lr, lr_anneal=cfg0.anneal, kl_direction=cfg0.kl_direction,
-                                     compile=cfg0.compile)
+        # 2. the one loss over the stacked parameters, 3. each run's memory (in the arena) and acting views
+        self.loss = VRACERLoss(nets, kl_direction=cfg0.kl_direction, compile=cfg0.compile)
+        self.stack = stack = self.loss.stack
+        self.arena = arena = MemoryArena(len(configs), compile=cfg0.compile)
+        self.runs: list[_Stacked] = []
+        for k, (run, rng) in enumerate(zip(runs, streams, strict=True)):
+            policy, value, _ = actor_critic_modules(stack.run_view(k))
+            buffer = make_buffer(run.cfg, task, value, stack.normalizer(k), compile=False,
+                                 storage_cls=partial(ArenaEpisodeStorage, arena=arena, run=k))
+            self.runs.append(_Stacked(run, k, rng, buffer, policy))
+        # 4. the stacked learner
+        self.learner = StackedVRACER(self.loss, [r.buffer for r in self.runs], arena, batch_size=cfg0.batch_size,
+                                     lr=cfg0.lr, lr_anneal=cfg0.anneal)
 
         # resume: everything but the envs' episodes in flight, which restart (as in `train`)
         for r in self.runs:
-            if r.cfg.resume and r.ckpt_path.exists():
-                state = load_checkpoint(r.ckpt_path, kind="training")
-                check_resumed_task(state, r.cfg, r.ckpt_path)
-                _load_run(r, state, stack, self.learner)
-            r.run_dir.mkdir(parents=True, exist_ok=True)
-            start = r.record.count
-            r.logger = ResumableTensorboardLogger(r.cfg.run_name, log_dir=r.cfg.out_dir + "/tensorboard",
-                                                  purge_step=start + 1 if r.resumes else None)
-            if not r.resumes:
-                (r.run_dir / "config.json").write_text(json.dumps(asdict(r.cfg), indent=2))
+            state = r.run.resume_state()
+            if state is not None:
+                self._load(r, state)
+            r.run.open()
             with r.rng:  # the collector is built where `train` builds it in the run's RNG stream
-                r.collector = make_collector(r.cfg, r.policy, seed=r.cfg.seed + 7919 * r.resumes)
+                r.collector = make_collector(r.cfg, r.policy, seed=r.run.collector_seed)
             r.iterator = iter(r.collector)
-            r.eval_env = CylinderNavigationEnv(r.cfg.eval_episodes, sensors=r.cfg.sensors, device=r.cfg.device,
-                                               config=task)
             r.frames0, r.steps0 = r.frames, r.steps_done
-            r.next_eval = (start // r.cfg.eval_every + 1) * r.cfg.eval_every
-            r.next_ckpt = (start // r.cfg.checkpoint_every + 1) * r.cfg.checkpoint_every
         self.model_steps = 0
         self.t0 = time.perf_counter()
         self.timing = {"collect": 0.0, "learn": 0.0, "after_batch": 0.0}  # wall seconds per phase, for the record
 
     @property
-    def live(self) -> list[_Run]:
+    def live(self) -> list[_Stacked]:
         return [r for r in self.runs if not r.finished]
 
     # -- the three phases of one iteration ------------------------------------------------------------------
@@ -229,11 +197,9 @@ class MultiRunTrainer:
         for r in self.live:
             with r.rng:
                 data: TensorDictBase = next(r.iterator)
-            r.logged_until = r.record.count
-            self.bar_update(r.record.add(**finished_episodes(data)))
+            self.bar_update(r.run.record_batch(data))
             r.buffer.extend(data)
             r.frames += data.numel()
-            r.buffer.pop_completed_returns()
             r.owed = gradient_steps_owed(r.buffer, r.frames, r.steps_done, r.cfg.warmup_frames,
                                          r.cfg.frames_per_gradient_step)
 
@@ -259,19 +225,16 @@ class MultiRunTrainer:
         elapsed = time.perf_counter() - self.t0
         for r in self.live:
             r.collector.update_policy_weights_()
-            r.record.log(r.logger, since=r.logged_until)
             if r.last is not None and (log_diagnostics or not r.diagnostics_logged):
-                _log_diagnostics(r, self.learner, elapsed, self.model_steps)
+                out, j = r.last
+                r.run.log_diagnostics(step_diagnostics(out, r.buffer, self.learner.optimizer.lr[r.index], run=j) | {
+                    "train/frames": r.frames, "speed/env_frames_per_s": (r.frames - r.frames0) / elapsed,
+                    "speed/gradient_steps_per_s": (r.steps_done - r.steps0) / elapsed,
+                    "speed/stacked_gradient_steps_per_s": self.model_steps / elapsed})
                 r.diagnostics_logged = True
-            if r.record.count >= r.next_eval:
-                log_periodic_evaluation(r.logger, r.eval_env, r.policy, r.cfg.sensors, r.cfg.eval_episodes,
-                                        self.task, r.record.count)
-                r.next_eval += r.cfg.eval_every
-            if r.record.count >= r.next_ckpt:
-                _save_run(r, self.stack, self.learner, self.task)
-                r.next_ckpt += r.cfg.checkpoint_every
-            if r.record.count >= r.cfg.episodes:
-                _finish(r, self.stack, self.learner, self.task, self.t0, self.timing)
+            r.run.after_batch(r.policy, partial(self._save, r))
+            if r.run.done:
+                self._finish(r)
 
     # -- the loop -------------------------------------------------------------------------------------------
     def bar_update(self, n: int) -> None:
@@ -281,14 +244,16 @@ class MultiRunTrainer:
     def train(self) -> list[dict]:
         """Run every run to its episode budget; returns the summaries (also in each run's summary.json)."""
         self.t0 = last_log = time.perf_counter()
+        for r in self.runs:
+            r.run.t0 = self.t0
         self._bar = tqdm(total=sum(c.episodes for c in self.configs),
                          initial=sum(min(r.record.count, r.cfg.episodes) for r in self.runs), unit="ep",
                          disable=not self.show, position=self.position, dynamic_ncols=True,
                          desc="+".join(dict.fromkeys(c.sensors for c in self.configs)) + f" x{len(self.runs)}")
         try:
             for r in self.runs:
-                if r.record.count >= r.cfg.episodes:  # resumed at its budget: only the outputs are missing
-                    _finish(r, self.stack, self.learner, self.task, self.t0, self.timing)
+                if r.run.done:  # resumed at its budget: only the outputs are missing
+                    self._finish(r)
             while self.live:
                 t = time.perf_counter()
                 self.collect()
@@ -319,80 +284,35 @@ class MultiRunTrainer:
                 r.collector = None
         torch.set_rng_state(self._outer_rng)
 
+    # -- per-run chores -------------------------------------------------------------------------------------
+    def _learner_state(self, r: _Stacked) -> dict:
+        """Run `r`'s learner in `VRACERTrainer.state_dict(network=False)`'s format (a `torch.optim.Adam` state; the
+        network is saved with the policy), so that a stacked run resumes alone and a single run inside a stack."""
+        return {"buffer": r.buffer.state_dict(), "optimizer": self.learner.optimizer.run_state_dict(r.index),
+                "frames": r.frames, "steps_done": r.steps_done, "base_lr": [float(r.cfg.lr)]}
 
-# ---------------------------------------------------------------------------------------------------- per-run chores
-def _log_diagnostics(r: _Run, learner: StackedVRACER, elapsed: float, model_steps: int) -> None:
-    """The scalars `navrl.experiment.config.log_diagnostics` writes for a single run, from run `r`'s slice of the last step."""
-    out, j = r.last
-    buffer, step = r.buffer, r.record.count
-    scalars = {f"loss/{k}": float(out[k][j]) for k in ("loss_policy", "loss_value", "loss_kl")}
-    for key in ("importance_weight", "far_fraction", "kl", "value_error", "policy_scale"):
-        scalars[f"refer/{key}"] = float(out[key][j])
-    scalars.update({
-        "refer/beta": buffer.beta, "refer/c_max": buffer.c_max, "refer/far_fraction_memory": buffer.far_fraction,
-        "train/lr": learner.optimizer.lr[r.index], "train/gradient_steps": r.steps_done, "train/frames": r.frames,
-        "speed/env_frames_per_s": (r.frames - r.frames0) / elapsed,
-        "speed/gradient_steps_per_s": (r.steps_done - r.steps0) / elapsed,
-        "speed/stacked_gradient_steps_per_s": model_steps / elapsed,
-    })
-    for k, v in scalars.items():
-        r.logger.log_scalar(k, v, step=step)
+    def _save(self, r: _Stacked) -> None:
+        r.run.save(self.stack.net(r.index, **r.cfg.net_kwargs()), self._learner_state(r),
+                   {"torch": r.rng.state.clone(), "python": random.getstate()}, stacked=True)
 
+    def _load(self, r: _Stacked, state: dict) -> None:
+        """Load a run's checkpoint (written by `train` or by `train_many`) into its slice of the stack."""
+        self.stack.load_run_state_dict(r.index, state["policy"]["net"])
+        trainer = state["trainer"]
+        r.buffer.load_state_dict(trainer["buffer"])
+        self.learner.optimizer.load_run_state_dict(r.index, trainer["optimizer"])
+        r.frames, r.steps_done = int(trainer["frames"]), int(trainer["steps_done"])
+        r.rng.state = state["rng"]["torch"].clone()
 
-def _checkpoint_payload(r: _Run, stack: StackedActorCritic, learner: StackedVRACER, task: NavigationConfig) -> dict:
-    """Run `r` in `train`'s checkpoint format (its `VRACERTrainer.state_dict` with a `torch.optim.Adam` state)."""
-    cfg = r.cfg
-    net = stack.net(r.index, **cfg.net_kwargs())
-    trainer = {"buffer": r.buffer.state_dict(), "loss": VRACERLoss(net).state_dict(),
-               "optimizer": learner.optimizer.run_state_dict(r.index), "frames": r.frames,
-               "steps_done": r.steps_done, "base_lr": [float(cfg.lr)]}
-    return {"policy": policy_payload(net, cfg.net_kwargs(), cfg.sensors, task), "trainer": trainer,
-            "record": r.record.state_dict(), "rng": {"torch": r.rng.state.clone(), "python": random.getstate()},
-            "resumes": r.resumes, "config": asdict(cfg), "stacked": True}
-
-
-def _save_run(r: _Run, stack: StackedActorCritic, learner: StackedVRACER, task: NavigationConfig) -> None:
-    save_checkpoint(r.ckpt_path, _checkpoint_payload(r, stack, learner, task), kind="training")
-
-
-def _load_run(r: _Run, state: dict, stack: StackedActorCritic, learner: StackedVRACER) -> None:
-    """Load a run's checkpoint (written by `train` or by `train_many`) into its slice of the stack."""
-    stack.load_run_state_dict(r.index, state["policy"]["net"])
-    trainer = state["trainer"]
-    r.buffer.load_state_dict(trainer["buffer"])
-    learner.optimizer.load_run_state_dict(r.index, trainer["optimizer"])
-    r.frames, r.steps_done = int(trainer["frames"]), int(trainer["steps_done"])
-    r.record.load_state_dict(state["record"])
-    r.rng.state = state["rng"]["torch"].clone()
-    r.resumes = int(state["resumes"]) + 1
-
-
-def _finish(r: _Run, stack: StackedActorCritic, learner: StackedVRACER, task: NavigationConfig, t0: float,
-            timing: dict | None = None) -> None:
-    """Freeze run `r` at its budget and write what `train` writes at the end: checkpoint, policy, final
-    evaluation, figures, summary."""
-    r.finished = True
-    if r.collector is not None:
-        r.collector.shutdown()
-        r.collector = None
-    wall = time.perf_counter() - t0
-    cfg = r.cfg
-    _save_run(r, stack, learner, task)
-    export_policy(r.run_dir / "policy.pt", stack.net(r.index, **cfg.net_kwargs()), cfg.net_kwargs(), cfg.sensors,
-                  task)
-    res = final_evaluation(cfg, r.run_dir, r.policy, r.record, r.logger, task)
-    r.summary = {
-        "run": cfg.run_name, "sensors": cfg.sensors, "task": task_record(task), "seed": cfg.seed,
-        "episodes": r.record.count,
-        "frames": r.frames, "gradient_steps": r.steps_done, "wall_seconds_this_session": wall,
-        "frames_per_second": (r.frames - r.frames0) / wall,
-        "gradient_steps_per_second": (r.steps_done - r.steps0) / wall, "resumes": r.resumes,
-        "backend": getattr(cfg, "backend", "local"), "stacked_runs": stack.runs, "evaluation": res.summary(),
-    }
-    if timing is not None:
-        r.summary["stacked_phase_seconds"] = dict(timing)
-    (r.run_dir / "summary.json").write_text(json.dumps(r.summary, indent=2))
-    r.logger.experiment.flush()
+    def _finish(self, r: _Stacked) -> None:
+        """Freeze run `r` at its budget and write what `train` writes at the end."""
+        r.finished = True
+        if r.collector is not None:
+            r.collector.shutdown()
+            r.collector = None
+        r.summary = r.run.finish(partial(self._save, r), self.stack.net(r.index, **r.cfg.net_kwargs()), r.policy,
+                                 r.frames, r.steps_done, r.frames0, r.steps0, stacked_runs=self.stack.runs,
+                                 stacked_phase_seconds=dict(self.timing))
 
 
 def configs_for_seeds(base: SwimmerConfig, seeds: list[int], **overrides) -> list[SwimmerConfig]:

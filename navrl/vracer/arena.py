@@ -3,11 +3,11 @@
 Why: a gradient step touches every run's memory twice (gather the minibatch and its Retrace targets; store the
 new ``rho``/``V`` and refresh the coefficients before the sampled steps).  As a Python loop over ``K`` memories
 those ~25 small ops per run cost about as much as the stacked network step itself.  Here each run keeps an
-ordinary :class:`~navrl.vracer.episode_storage.EpisodeStorage` (its own ring, FIFO eviction, episode bookkeeping, reward
-scale, ``c_max``, far count, full recomputes: all unchanged code), but the tensors behind it are slice ``k`` of
-arena tensors, so the two per-step kernels below run once over all runs, reusing the storage's Retrace kernels
-(:func:`~navrl.vracer.retrace.query_blocked`, :func:`~navrl.vracer.retrace.refresh_blocks_`) with per-run row offsets.
-Element by element they compute what ``EpisodeStorage``'s own kernels compute.
+ordinary :class:`~navrl.vracer.episode_storage.EpisodeStorage` (its own ring, FIFO eviction, episode bookkeeping,
+reward scale, ``c_max``, far count, full recomputes: all unchanged code), but the tensors behind it are slice ``k``
+of arena tensors, so the storage's own two per-step kernels
+(:func:`~navrl.vracer.episode_storage.gather_minibatch`, :func:`~navrl.vracer.episode_storage.update_replayed_slots`)
+run once over all runs, with per-run row offsets.
 """
 
 from __future__ import annotations
@@ -15,21 +15,29 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from navrl.vracer.episode_storage import _FIRST, _RHO, _TRUNCATED, EpisodeStorage
-from navrl.vracer.retrace import query_blocked, refresh_blocks_
+from navrl.vracer.episode_storage import EpisodeStorage, gather_minibatch, update_replayed_slots
 
-__all__ = ["ArenaEpisodeStorage", "MemoryArena", "arena_gather", "arena_replay_update"]
+__all__ = ["ArenaEpisodeStorage", "MemoryArena"]
 
 #: the EpisodeStorage tensors that live in the arena (all its per-slot and per-episode tensors)
 _ARENA_TENSORS = EpisodeStorage._TENSORS
 
 
 class MemoryArena:
-    """Arena tensors ``[runs, ...]``, allocated on the first request for each name; run ``k`` owns slice ``k``."""
+    """Arena tensors ``[runs, ...]``, allocated on the first request for each name; run ``k`` owns slice ``k``.
 
-    def __init__(self, runs: int):
+    ``compile``: ``torch.compile`` the two kernels for calls with ``compiled=True`` (the caller makes its first
+    compiled call an all-runs one, so that the static graph serves the common case).
+    """
+
+    def __init__(self, runs: int, compile: bool = False):
         self.runs = int(runs)
         self.tensors: dict[str, Tensor] = {}
+        self._kernels = (gather_minibatch, update_replayed_slots)
+        self._compiled = (
+            torch.compile(gather_minibatch, options={"assert_indirect_indexing": False}),  # sampled slots: in range
+            torch.compile(update_replayed_slots),
+        ) if compile else self._kernels
 
     def region(self, run: int, name: str, like: Tensor) -> Tensor:
         """Slice ``run`` of arena tensor ``name`` (shaped and typed like ``like``), holding a copy of ``like``."""
@@ -46,6 +54,34 @@ class MemoryArena:
     def flat(self, name: str) -> Tensor:
         """Arena tensor ``name`` with the run dim merged into the next one (``[runs * n, ...]``, a view)."""
         return self.tensors[name].flatten(0, 1)
+
+    # -- the two per-step kernels over every run's memory ---------------------------------------------------
+    @staticmethod
+    def bases(storage: EpisodeStorage, per_slot: Tensor) -> tuple[Tensor, Tensor]:
+        """Where the memory of each slot's run (``per_slot``) starts in the flat arena rows and Retrace table."""
+        return per_slot * storage.size, per_slot * storage.recurrence.table.shape[0]
+
+    def gather(self, storage: EpisodeStorage, slots: Tensor, bases: tuple[Tensor, Tensor], compiled: bool = False
+               ) -> tuple[Tensor, Tensor]:
+        """Minibatch rows and current Retrace targets of ring ``slots`` (run-local) of the runs whose memories
+        start at ``bases`` (:meth:`bases`).  ``storage``: any run's storage (they share the layout)."""
+        gather = (self._compiled if compiled else self._kernels)[0]
+        rec = storage.recurrence
+        return gather(self.flat("_rows"), self.flat("table"), slots, rec.offsets, rec.follow, rec.identity, *bases)
+
+    def update_replayed(self, storage: EpisodeStorage, slots: Tensor, per_slot: Tensor, bases: tuple[Tensor, Tensor],
+                        runs: int, rho: Tensor, value: Tensor, target: Tensor, compiled: bool = False
+                        ) -> tuple[Tensor, Tensor]:
+        """Store ``rho``/``V``/target of the sampled ``slots`` of ``runs`` runs (run-major) and refresh the Retrace
+        coefficients before them; returns each run's far-count change ``[runs]`` and the truncated-end mask."""
+        update = (self._compiled if compiled else self._kernels)[1]
+        rec = storage.recurrence
+        return update(
+            self.flat("_replay"), self.flat("_rows"), self.flat("_row_flags"), self.flat("table"), slots, rho, value,
+            target, self.tensors["c_max"].index_select(0, per_slot),
+            self.tensors["reward_scale"].index_select(0, per_slot), storage.gamma, rec.offsets, storage.reward_col,
+            rec.sink, rec.layout, storage.size, runs, *bases,
+        )
 
 
 class ArenaEpisodeStorage(EpisodeStorage):
@@ -69,48 +105,6 @@ class ArenaEpisodeStorage(EpisodeStorage):
         return self._head
 
     def add_far_count(self, delta: int) -> None:
-        """Account for far-policy flags changed by :func:`arena_replay_update` (what ``write_replay`` does)."""
+        """Account for far-policy flags changed by :meth:`MemoryArena.update_replayed` (what ``write_replay``
+        does)."""
         self._far_count += int(delta)
-
-
-def arena_gather(
-    rows: Tensor, table: Tensor, slots: Tensor, row_base: Tensor, table_base: Tensor, offsets: Tensor,
-    follow: Tensor, identity: int,
-) -> tuple[Tensor, Tensor]:
-    """Minibatch rows and current Retrace targets of every run at once.
-
-    ``rows``/``table``: the flat arena ``_rows`` ``[K * size, W]`` and ``table`` ``[K * T, 2]``; ``slots``:
-    run-local ring slots; ``row_base``/``table_base``: ``run * size`` and ``run * T`` of each slot's run.
-    """
-    return rows.index_select(0, slots + row_base), query_blocked(table, slots, offsets, follow, identity, table_base)
-
-
-def arena_replay_update(
-    replay: Tensor, rows: Tensor, row_flags: Tensor, table: Tensor, slots: Tensor, row_base: Tensor,
-    table_base: Tensor, rho: Tensor, value: Tensor, target: Tensor, c_max: Tensor, reward_scale: Tensor,
-    gamma: float, offsets: Tensor, reward_col: int, sink: int, layout: tuple[int, int, int], size: int,
-    runs: int,
-) -> tuple[Tensor, Tensor]:
-    """``EpisodeStorage``'s post-step kernel for the distinct sampled slots of ``runs`` runs (``n = runs * B``
-    slots, run-major): store ``rho``/``V``/target, rewrite the Retrace coefficients of the preceding steps and
-    refresh their block summaries.
-
-    ``c_max`` ``[n, 2]`` (``c_max``, ``1 / c_max``) and ``reward_scale`` ``[n]`` are each slot's run's values.
-    Returns the change of each run's far-policy count ``[runs]`` and the mask of slots that end a truncated
-    episode.
-    """
-    flat = slots + row_base
-    old_rho = replay[flat, _RHO]
-    far_new = (rho > c_max[:, 0]) | (rho < c_max[:, 1])
-    far_old = (old_rho > c_max[:, 0]) | (old_rho < c_max[:, 1])
-    far_delta = far_new.view(runs, -1).sum(-1) - far_old.view(runs, -1).sum(-1)
-    replay.index_put_((flat,), torch.stack([rho, value, target], -1))
-    flags = row_flags[flat]
-    previous = torch.remainder(slots - 1, size)
-    rho_bar = rho.clamp(max=1.0)
-    a = torch.addcmul(rows[previous + row_base, reward_col] * reward_scale, 1.0 - rho_bar, value, value=gamma)
-    b = gamma * rho_bar
-    local = torch.where((flags & _FIRST) != 0, sink, previous)
-    table.index_put_((local + table_base,), torch.stack([a, b], -1))
-    refresh_blocks_(table, torch.div(local, offsets.shape[0], rounding_mode="floor"), offsets, layout, table_base)
-    return far_delta, (flags & _TRUNCATED) != 0

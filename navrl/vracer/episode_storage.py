@@ -27,20 +27,26 @@ from torchrl.data.replay_buffers.storages import Storage
 
 from navrl.vracer.retrace import BlockedLinearRecurrence, query_blocked, refresh_blocks_
 
-__all__ = ["Episode", "EpisodeStorage"]
+__all__ = ["Episode", "EpisodeStorage", "gather_minibatch", "update_replayed_slots"]
 
 _FIRST, _LAST, _TRUNCATED = 1, 2, 4
 _RHO, _VALUE, _TARGET = 0, 1, 2
 
 
-def _gather_kernel(
-    rows: Tensor, table: Tensor, index: Tensor, offsets: Tensor, follow: Tensor, identity: int
+def gather_minibatch(
+    rows: Tensor, table: Tensor, index: Tensor, offsets: Tensor, follow: Tensor, identity: int,
+    row_base: Tensor | None = None, table_base: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Minibatch rows and their current Retrace targets (one compilable graph)."""
-    return rows.index_select(0, index), query_blocked(table, index, offsets, follow, identity)
+    """Minibatch rows and their current Retrace targets (one compilable graph).
+
+    ``row_base``/``table_base`` (per slot): where each slot's memory starts in ``rows``/``table`` when several
+    memories lie end to end in one tensor (stacked runs: :class:`~navrl.vracer.arena.MemoryArena`); None for one memory.
+    """
+    flat = index if row_base is None else index + row_base
+    return rows.index_select(0, flat), query_blocked(table, index, offsets, follow, identity, table_base)
 
 
-def _replay_kernel(
+def update_replayed_slots(
     replay: Tensor,
     rows: Tensor,
     row_flags: Tensor,
@@ -56,28 +62,38 @@ def _replay_kernel(
     reward_col: int,
     sink: int,
     layout: tuple[int, int, int],
+    size: int,
+    runs: int = 1,
+    row_base: Tensor | None = None,
+    table_base: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Post-step update of distinct sampled slots (one compilable graph, all writes in place).
 
-    ``c_max`` is ``[c_max, 1 / c_max]``.  Stores ``rho``/``V``/target, returns the change of the far-policy count
-    and the mask of sampled steps that
-    end a truncated episode; rewrites the Retrace coefficients of the preceding steps,
+    ``c_max`` is ``[c_max, 1 / c_max]`` (``[n, 2]`` per slot for stacked memories), ``reward_scale`` a scalar (or
+    ``[n]``).  Stores ``rho``/``V``/target, returns the change of the far-policy count (``[runs]``: the ``n``
+    slots are ``runs`` memories' minibatches, run-major) and the mask of sampled steps that end a truncated
+    episode; rewrites the Retrace coefficients of the preceding steps,
     ``Q_{t-1} = r_t + gamma (1 - rho_bar_t) V_t + gamma rho_bar_t Q_t``, and refreshes their block summaries
-    (first steps of episodes write into the scratch sink instead).
+    (first steps of episodes write into the scratch sink instead).  ``size`` is one memory's ring size;
+    ``row_base``/``table_base`` as in :func:`gather_minibatch`.  Stacked runs call it once for all their memories
+    (:class:`~navrl.vracer.arena.MemoryArena`), element by element what each memory's own call computes.
     """
-    size = rows.shape[0]
-    old_rho = replay[index, _RHO]
-    far_delta = ((rho > c_max[0]) | (rho < c_max[1])).sum() - ((old_rho > c_max[0]) | (old_rho < c_max[1])).sum()
+    flat = index if row_base is None else index + row_base
+    old_rho = replay[flat, _RHO]
+    far_new = (rho > c_max[..., 0]) | (rho < c_max[..., 1])
+    far_old = (old_rho > c_max[..., 0]) | (old_rho < c_max[..., 1])
+    far_delta = far_new.view(runs, -1).sum(-1) - far_old.view(runs, -1).sum(-1)
     # index_put_ rather than index_copy_: inductor keeps it in place (index_copy_ made it copy the whole tensor)
-    replay.index_put_((index,), torch.stack([rho, value, target], -1))
-    flags = row_flags[index]
+    replay.index_put_((flat,), torch.stack([rho, value, target], -1))
+    flags = row_flags[flat]
     previous = torch.remainder(index - 1, size)
     rho_bar = rho.clamp(max=1.0)
-    a = torch.addcmul(rows[previous, reward_col] * reward_scale, 1.0 - rho_bar, value, value=gamma)
+    prev_rows = previous if row_base is None else previous + row_base
+    a = torch.addcmul(rows[prev_rows, reward_col] * reward_scale, 1.0 - rho_bar, value, value=gamma)
     b = gamma * rho_bar
     slots = torch.where((flags & _FIRST) != 0, sink, previous)
-    table.index_put_((slots,), torch.stack([a, b], -1))
-    refresh_blocks_(table, torch.div(slots, offsets.shape[0], rounding_mode="floor"), offsets, layout)
+    table.index_put_((slots if table_base is None else slots + table_base,), torch.stack([a, b], -1))
+    refresh_blocks_(table, torch.div(slots, offsets.shape[0], rounding_mode="floor"), offsets, layout, table_base)
     return far_delta, (flags & _TRUNCATED) != 0
 
 
@@ -125,15 +141,20 @@ class EpisodeStorage(Storage):
         # the sampler's slots are always in range, so the compiled gather may skip inductor's per-element bound
         # checks (~30 % of its time); storage.get(index) with user indices keeps the checked eager path
         self._sample_gather = (
-            torch.compile(_gather_kernel, dynamic=False, options={"assert_indirect_indexing": False})
-            if compile else _gather_kernel
+            torch.compile(gather_minibatch, dynamic=False, options={"assert_indirect_indexing": False})
+            if compile else gather_minibatch
         )
-        self._replay_update = torch.compile(_replay_kernel, dynamic=False) if compile else _replay_kernel
+        self._replay_update = torch.compile(update_replayed_slots, dynamic=False) if compile else update_replayed_slots
         self.value_fn: Callable[[Tensor], Tensor] | None = None
         self.keys = None  # set by the buffer (sample keys)
         self.recurrence = BlockedLinearRecurrence(size, self.block_size, horizon=self.max_episode_steps)
         self._allocated = False
         self._reset_counters()
+
+    @property
+    def reward_col(self) -> int:
+        """Column of the reward in the packed step rows (after observation, action, loc and scale)."""
+        return self._reward_col
 
     @property
     def reward_scale(self) -> float:
@@ -197,7 +218,7 @@ class EpisodeStorage(Storage):
         """Minibatch at ring slots ``index``: stored observation/action/mu plus the current Retrace target."""
         keys = self.keys
         rec = self.recurrence
-        gather = self._sample_gather if _trusted else _gather_kernel
+        gather = self._sample_gather if _trusted else gather_minibatch
         rows, targets = gather(self._rows, rec.table, index, rec.offsets, rec.follow, rec.identity)
         n = index.shape[0]
         c = self.columns
@@ -377,6 +398,7 @@ class EpisodeStorage(Storage):
             importance_weight.reshape(-1).to(device, dtype), state_value.reshape(-1).to(device, dtype),
             target.reshape(-1).to(device, dtype),
             self._c_max_t, self._reward_scale_t, self.gamma, rec.offsets, self._reward_col, rec.sink, rec.layout,
+            self.size,
         )
         self._far_count += int(far_delta)
         return index[truncated]

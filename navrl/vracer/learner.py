@@ -1,31 +1,37 @@
-"""A generic V-RACER training step and loop: collector -> ReF-ER buffer -> loss -> optimiser.
+"""The V-RACER learner: F observed transitions per gradient step, the annealed learning rate, one step's diagnostics.
 
-The recipe keeps the loop visible::
+A training loop keeps the loop visible::
 
     for data in collector:
         for _ in range(trainer.observe(data)):   # stores whole episodes, returns the gradient steps now owed
-            trainer.step()                         # sample, loss, backward, Adam, in-place buffer update
+            out = trainer.step()                   # sample, loss, backward, Adam, in-place memory update
         collector.update_policy_weights_()
 
-:meth:`VRACERTrainer.train` is that loop, for callers that want one call.
+:meth:`VRACERTrainer.train` is that loop for any TorchRL collector (e.g. ``recipes/pendulum_vracer.py``); the
+navigation runs write it out (``navrl.experiment.single_run``).  :func:`step_diagnostics` names what one step
+reports, for every loop alike (single runs, stacked runs, this generic loop).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections import deque
+from collections.abc import Iterable, Mapping
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+from tqdm import tqdm
 
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.refer import annealed
 from navrl.vracer.replay import ReFERReplayBuffer
 
-__all__ = ["VRACERTrainer", "evaluate_policy", "gradient_steps_owed"]
+__all__ = ["VRACERTrainer", "evaluate_policy", "gradient_steps_owed", "step_diagnostics"]
 
-_LOSS_KEYS = ("loss_policy", "loss_value", "loss_kl")
+#: the loss's outputs logged as ``loss/<key>`` and ``refer/<key>``
+LOSS_KEYS = ("loss_policy", "loss_value", "loss_kl")
+REFER_KEYS = ("importance_weight", "far_fraction", "kl", "value_error", "policy_scale")
 
 
 def gradient_steps_owed(
@@ -38,11 +44,26 @@ def gradient_steps_owed(
     return max(int((frames - warmup_frames) / frames_per_gradient_step) - steps_done, 0)
 
 
+def step_diagnostics(out: Mapping, buffer: ReFERReplayBuffer, lr: float, run: int | None = None) -> dict[str, float]:
+    """The scalars of one gradient step, named as every training loop logs them: ``loss/*`` (the three losses),
+    ``refer/*`` (the batch's mean rho, far fraction, KL, value error and sigma; the memory's beta, c_max and far
+    fraction), ``train/lr`` and ``train/gradient_steps``.  ``run``: the run's slice of a stacked step's outputs."""
+    def pick(value) -> float:
+        value = value if run is None else value[run]
+        return float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
+
+    scalars = {f"loss/{k}": pick(out[k]) for k in LOSS_KEYS}
+    scalars.update({f"refer/{k}": pick(out[k]) for k in REFER_KEYS})
+    scalars.update({"refer/beta": buffer.beta, "refer/c_max": buffer.c_max,
+                    "refer/far_fraction_memory": buffer.far_fraction, "train/lr": float(lr),
+                    "train/gradient_steps": buffer.gradient_steps})
+    return scalars
+
+
 class VRACERTrainer:
     """Keeps ``F`` observed transitions per gradient step and anneals ``lr_k = lr / (1 + A k)``.
 
     Args:
-        collector: any TorchRL collector (or iterable of collected batches) feeding ``buffer``.
         buffer: the :class:`~navrl.vracer.replay.ReFERReplayBuffer`.
         loss: the :class:`~navrl.vracer.loss.VRACERLoss`.
         optimizer: e.g. ``torch.optim.Adam(net.parameters(), lr=1e-4, fused=True)``; its lr is the base lr.
@@ -50,12 +71,10 @@ class VRACERTrainer:
         warmup_frames: ``N_min``: no gradient step before the memory holds this many transitions; afterwards
             the number of steps is ``(frames seen - N_min) / F``.
         lr_anneal: ``A`` of the learning-rate schedule (the paper uses the ``A`` of ``c_max``).
-        logger: optional TorchRL logger (``torchrl.record.loggers``); scalars every ``log_interval`` steps.
     """
 
     def __init__(
         self,
-        collector: Iterable[TensorDictBase] | None,
         buffer: ReFERReplayBuffer,
         loss: VRACERLoss,
         optimizer: torch.optim.Optimizer,
@@ -63,27 +82,20 @@ class VRACERTrainer:
         frames_per_gradient_step: float = 1.0,
         warmup_frames: int = 10_000,
         lr_anneal: float = 5e-7,
-        logger=None,
-        log_interval: int = 1000,
     ):
-        self.collector, self.buffer, self.loss, self.optimizer = collector, buffer, loss, optimizer
+        self.buffer, self.loss, self.optimizer = buffer, loss, optimizer
         self.frames_per_gradient_step = float(frames_per_gradient_step)
         self.warmup_frames = int(warmup_frames)
         self.lr_anneal = float(lr_anneal)
-        self.logger, self.log_interval = logger, int(log_interval)
         self.base_lr = [float(group["lr"]) for group in optimizer.param_groups]
         self.frames = 0
         self.steps_done = 0  # gradient steps taken by this trainer since training started
-        self.episode_returns: list[float] = []
-        self.history: list[dict[str, float]] = []
-        self._start_time = time.perf_counter()
 
     # -- the two calls of the loop --------------------------------------------------------------------------
     def observe(self, data: TensorDictBase) -> int:
         """Store a collected batch; return how many gradient steps are owed now (0 while warming up)."""
         self.buffer.extend(data)
         self.frames += data.numel()
-        self.episode_returns.extend(self.buffer.pop_completed_returns())
         return gradient_steps_owed(self.buffer, self.frames, self.steps_done, self.warmup_frames,
                                    self.frames_per_gradient_step)
 
@@ -103,54 +115,72 @@ class VRACERTrainer:
         self.optimizer.step()
         self.buffer.update_replayed(sample)
         self.steps_done += 1
-        if self.log_interval and self.buffer.gradient_steps % self.log_interval == 0:
-            self.log(out)
         return out
 
-    def train(self) -> list[dict[str, float]]:
-        """Run the collector to exhaustion with the loop above; returns the logged history."""
-        for data in self.collector:
-            for _ in range(self.observe(data)):
-                self.step()
-            update = getattr(self.collector, "update_policy_weights_", None)
-            if update is not None:
-                update()
-        return self.history
+    @property
+    def lr(self) -> float:
+        """The learning rate of the last step (first parameter group)."""
+        return float(self.optimizer.param_groups[0]["lr"])
 
-    # -- diagnostics ----------------------------------------------------------------------------------------
-    def log(self, out: TensorDictBase) -> dict[str, float]:
-        """Record (and send to the logger) the ReF-ER diagnostics of the last step."""
-        buffer = self.buffer
-        row = {f"train/{key}": float(value.detach()) for key, value in out.items()}
-        recent = self.episode_returns[-20:]
-        row.update({
-            "refer/beta": buffer.beta,
-            "refer/c_max": buffer.c_max,
-            "refer/far_fraction_memory": buffer.far_fraction,
-            "train/lr": float(self.optimizer.param_groups[0]["lr"]),
-            "train/gradient_steps": buffer.gradient_steps,
-            "train/frames": self.frames,
-            "train/memory_steps": len(buffer),
-            "train/wall_time": time.perf_counter() - self._start_time,
-        })
-        if recent:
-            row["train/episode_return"] = sum(recent) / len(recent)
-        self.history.append(row)
-        if self.logger is not None:
-            for key, value in row.items():
-                self.logger.log_scalar(key, value, step=buffer.gradient_steps)
-        return row
+    def diagnostics(self, out: TensorDictBase) -> dict[str, float]:
+        """:func:`step_diagnostics` of the step that returned ``out``."""
+        return step_diagnostics(out, self.buffer, self.lr)
+
+    # -- a generic loop -------------------------------------------------------------------------------------
+    def train(self, collector: Iterable[TensorDictBase], logger=None, log_interval: int = 1000,
+              progress: bool = False) -> list[dict[str, float]]:
+        """Run ``collector`` to exhaustion with the loop above; every ``log_interval`` gradient steps, record
+        :meth:`diagnostics` plus frames, memory size, wall time and the mean return of the last 20 finished
+        episodes (read from ``("next", "episode_reward")``, TorchRL's ``RewardSum``, when the env has it), send
+        them to ``logger`` (step axis: gradient steps) and return them all."""
+        history: list[dict[str, float]] = []
+        recent: deque[float] = deque(maxlen=20)
+        t0 = time.perf_counter()
+        bar = tqdm(total=getattr(collector, "total_frames", None), unit="frame", disable=not progress)
+        try:
+            for data in collector:
+                bar.update(data.numel())
+                done = data.get(("next", "done"), None)
+                returns = data.get(("next", "episode_reward"), None)
+                if done is not None and returns is not None:
+                    recent.extend(returns.reshape(-1)[done.reshape(-1)].tolist())
+                for _ in range(self.observe(data)):
+                    out = self.step()
+                    if log_interval and self.buffer.gradient_steps % log_interval == 0:
+                        row = self.diagnostics(out) | {"train/frames": self.frames,
+                                                       "train/memory_steps": len(self.buffer),
+                                                       "train/wall_time": time.perf_counter() - t0}
+                        if recent:
+                            row["train/episode_return"] = sum(recent) / len(recent)
+                        history.append(row)
+                        if logger is not None:
+                            for key, value in row.items():
+                                logger.log_scalar(key, value, step=self.buffer.gradient_steps)
+                        bar.set_postfix(ret=f"{row.get('train/episode_return', float('nan')):.0f}",
+                                        beta=f"{row['refer/beta']:.3f}")
+                update = getattr(collector, "update_policy_weights_", None)
+                if update is not None:
+                    update()
+        finally:
+            bar.close()
+        return history
 
     # -- checkpointing --------------------------------------------------------------------------------------
-    def state_dict(self) -> dict:
-        """Buffer (contents, counters, beta, RNG), network, optimiser and frame accounting; tensors/scalars only."""
-        return {"buffer": self.buffer.state_dict(), "loss": self.loss.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "frames": self.frames, "steps_done": self.steps_done,
-                "base_lr": list(self.base_lr)}
+    def state_dict(self, network: bool = True) -> dict:
+        """Buffer (contents, counters, beta, RNG), network (the loss's weights; ``network=False``: left out, for a
+        caller that saves them itself, as a run does with its policy), optimiser and frame accounting; tensors and
+        scalars only."""
+        state = {"buffer": self.buffer.state_dict(), "optimizer": self.optimizer.state_dict(), "frames": self.frames,
+                 "steps_done": self.steps_done, "base_lr": list(self.base_lr)}
+        if network:
+            state["loss"] = self.loss.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`; one saved with ``network=False`` leaves the network to the caller."""
         self.buffer.load_state_dict(state["buffer"])
-        self.loss.load_state_dict(state["loss"])
+        if "loss" in state:
+            self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.frames, self.steps_done = int(state["frames"]), int(state["steps_done"])
         self.base_lr = list(state["base_lr"])

@@ -21,7 +21,8 @@ if TYPE_CHECKING:
     from tensordict.utils import NestedKey
     from torchrl.data import TensorSpec
 
-__all__ = ["ActorCritic", "ActorCriticNet", "ObservationNormalizer", "actor_critic_modules", "make_actor_critic"]
+__all__ = ["ActorCritic", "ActorCriticNet", "ObservationNormalizer", "actor_critic_module", "actor_critic_modules",
+           "make_actor_critic"]
 
 _ACTIVATIONS = {"softsign": nn.Softsign, "tanh": nn.Tanh, "relu": nn.ReLU}
 
@@ -92,11 +93,12 @@ class _ValueOnly(nn.Module):
 
 
 class ActorCritic(NamedTuple):
-    """The network and its two TensorDict views (sharing parameters)."""
+    """The network and its TensorDict views (sharing parameters)."""
 
     net: ActorCriticNet
     policy: ProbabilisticActor  # writes loc, scale, state_value, action
     value: TensorDictModule  # writes state_value
+    module: TensorDictModule  # writes loc, scale, state_value: what VRACERLoss takes
 
 
 def make_actor_critic(
@@ -115,21 +117,27 @@ def make_actor_critic(
     ``set_exploration_type(ExplorationType.DETERMINISTIC)`` the action is the mean.
     """
     net = ActorCriticNet(obs_dim, action_dim, **net_kwargs)
-    policy, value = actor_critic_modules(net, action_spec=action_spec, observation_key=observation_key,
-                                         action_key=action_key)
-    return ActorCritic(net, policy, value)
+    return ActorCritic(net, *actor_critic_modules(net, action_spec=action_spec, observation_key=observation_key,
+                                                   action_key=action_key))
+
+
+def actor_critic_module(net: nn.Module, observation_key: NestedKey = "observation") -> TensorDictModule:
+    """``net`` as a TensorDict module ``observation -> (loc, scale, state_value)``: what the actor samples from and
+    what :class:`~navrl.vracer.loss.VRACERLoss` evaluates."""
+    return TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale", "state_value"])
 
 
 def actor_critic_modules(
     net: nn.Module, *, action_spec: TensorSpec | None = None, observation_key: NestedKey = "observation",
     action_key: NestedKey = "action",
-) -> tuple[ProbabilisticActor, TensorDictModule]:
-    """The policy and value views of any module mapping ``observation -> (loc, scale, state_value)``.
+) -> tuple[ProbabilisticActor, TensorDictModule, TensorDictModule]:
+    """The policy, value and loss views of any module mapping ``observation -> (loc, scale, state_value)``.
 
-    Shared by :func:`make_actor_critic` and the per-run views of stacked networks (``navrl.experiment.stacked_runs``), so that a
-    run acts through exactly the modules (and the same ``RedrawnNormal`` noise draws) a single run uses.
+    Shared by :func:`make_actor_critic` and the per-run views of stacked networks
+    (``navrl.experiment.stacked_runs``), so that a run acts through exactly the modules (and the same
+    ``RedrawnNormal`` noise draws) a single run uses.
     """
-    module = TensorDictModule(net, in_keys=[observation_key], out_keys=["loc", "scale", "state_value"])
+    module = actor_critic_module(net, observation_key)
     policy = ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
@@ -139,4 +147,4 @@ def actor_critic_modules(
         return_log_prob=False,
     )
     value = TensorDictModule(_ValueOnly(net), in_keys=[observation_key], out_keys=["state_value"])
-    return policy, value
+    return policy, value, module

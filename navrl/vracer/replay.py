@@ -12,49 +12,22 @@ because the learner step is the bottleneck of this algorithm.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.data import ReplayBuffer
 from torchrl.data.replay_buffers import Sampler, Writer
 
 from navrl.vracer.episode_storage import Episode, EpisodeStorage
+from navrl.vracer.keys import ReFERKeys
 from navrl.vracer.networks import ObservationNormalizer
 from navrl.vracer.refer import ReFERSchedule
 
 __all__ = ["DistinctUniformSampler", "EpisodeWriter", "ReFERKeys", "ReFERReplayBuffer", "complete_distinct",
-           "sample_distinct"]
-
-
-@dataclass
-class ReFERKeys:
-    """TensorDict keys the memory reads from collected data, writes into samples and reads back after a step."""
-
-    observation: NestedKey = "observation"
-    action: NestedKey = "action"
-    loc: NestedKey = "loc"  # behaviour policy mean (mu) written by the actor
-    scale: NestedKey = "scale"  # behaviour policy std
-    state_value: NestedKey = "state_value"
-    reward: NestedKey = ("next", "reward")
-    done: NestedKey = ("next", "done")
-    terminated: NestedKey = ("next", "terminated")
-    truncated: NestedKey = ("next", "truncated")
-    next_observation: NestedKey = ("next", "observation")
-    next_state_value: NestedKey = ("next", "state_value")
-    traj_ids: NestedKey = ("collector", "traj_ids")
-    mask: NestedKey = ("collector", "mask")  # padding mask of split_trajs=True collectors
-    # written into samples
-    retrace_target: NestedKey = "retrace_target"
-    index: NestedKey = "index"
-    beta: NestedKey = "refer_beta"
-    c_max: NestedKey = "refer_c_max"
-    # read back by update_replayed (written by the loss)
-    importance_weight: NestedKey = "importance_weight"
+           "sample_distinct", "sample_distinct_rows"]
 
 
 def _identity(data):
@@ -68,9 +41,22 @@ def sample_distinct(n: int, k: int, generator: torch.Generator | None = None) ->
     missing.  The result is the set of the first ``k`` distinct values of an i.i.d. uniform stream, which is a
     uniformly random ``k``-subset.  Expected redraw rounds are ~1 + k^2 / (2n).
     """
-    if k > n:
-        raise ValueError(f"cannot draw {k} distinct steps from {n}")
-    return complete_distinct(torch.randint(n, (k,), generator=generator), n, generator)
+    return sample_distinct_rows([n], k, [generator])[0]
+
+
+def sample_distinct_rows(lengths: Sequence[int], k: int, generators: Sequence[torch.Generator | None]) -> Tensor:
+    """:func:`sample_distinct` for several memories at once: row ``r`` of the ``[R, k]`` result is what
+    ``sample_distinct(lengths[r], k, generators[r])`` returns, from the same draws.  Every row's first draw is
+    sorted in one batched call; only rows whose first draw repeats a value are completed one by one
+    (:func:`complete_distinct`).  A single memory's sampler is the one-row case, stacked runs the K-row one."""
+    for n in lengths:
+        if k > n:
+            raise ValueError(f"cannot draw {k} distinct steps from {n}")
+    draws = torch.stack([torch.randint(n, (k,), generator=g) for n, g in zip(lengths, generators, strict=True)])
+    ordered = draws.sort(-1).values
+    for i in (ordered[:, 1:] == ordered[:, :-1]).any(-1).nonzero().flatten().tolist():
+        ordered[i] = complete_distinct(draws[i], lengths[i], generators[i])
+    return ordered
 
 
 def complete_distinct(draw: Tensor, n: int, generator: torch.Generator | None = None) -> Tensor:
@@ -130,7 +116,6 @@ class EpisodeWriter(Writer):
         super().__init__()
         self.keys = keys or ReFERKeys()
         self._staging: dict[int, list[Tensor]] = {}
-        self.completed_returns: list[float] = []  # sum of rewards of each committed episode (drained by users)
 
     def register_storage(self, storage: EpisodeStorage) -> None:
         super().register_storage(storage)
@@ -206,7 +191,6 @@ class EpisodeWriter(Writer):
                     values=None if torch.isnan(values).any() else values,
                     final_value=None if math.isnan(final_value) else final_value,
                 ))
-                self.completed_returns.append(float(ep_rows[:, width - 1].sum()))
             elif sum(c.shape[0] for c in self._staging[key]) > self._storage.max_episode_steps:
                 raise ValueError(f"an episode grew past max_episode_steps={self._storage.max_episode_steps}")
         return self._storage.add_episodes(complete)
@@ -341,11 +325,6 @@ class ReFERReplayBuffer(ReplayBuffer):
     @property
     def num_episodes(self) -> int:
         return self._storage.num_episodes
-
-    def pop_completed_returns(self) -> list[float]:
-        """Undiscounted returns of the episodes committed since the last call."""
-        out, self._writer.completed_returns = self._writer.completed_returns, []
-        return out
 
     # -- the ReF-ER cycle ------------------------------------------------------------------------------------
     def start_training(self) -> None:

@@ -131,8 +131,8 @@ def refresh_blocks_(
     :class:`BlockedLinearRecurrence` for the layout); duplicates write identical values.
 
     ``row_offset`` (same shape as ``blocks``) shifts every table row read and written: with the tables of several
-    recurrences laid end to end in one tensor (stacked runs, ``navrl.experiment.stacked_runs``), block ``j`` of the table that
-    starts at row ``o`` is ``(blocks=j, row_offset=o)``, so one call refreshes blocks of every table.
+    recurrences laid end to end in one tensor (stacked runs, :class:`~navrl.vracer.arena.MemoryArena`), block ``j``
+    of the table that starts at row ``o`` is ``(blocks=j, row_offset=o)``, so one call refreshes blocks of every table.
     """
     first_summary, num_blocks, num_follow = layout
     block_size = offsets.shape[0]

@@ -73,7 +73,7 @@ class StackedActorCritic:
         self.template = copy.deepcopy(nets[0]).to("meta")  # the architecture; weights come from the stacks
         self.runs = len(nets)
         self.obs_dim, self.action_dim = nets[0].obs_dim, nets[0].action_dim
-        self._batched = vmap(partial(_call, self.template))
+        self.functional = vmap(partial(_call, self.template))
 
     # -- the learner's forward ------------------------------------------------------------------------------
     def select(self, runs: Tensor | None) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
@@ -85,7 +85,7 @@ class StackedActorCritic:
 
     def forward(self, observation: Tensor, runs: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         params, buffers = self.select(runs)
-        return self._batched(params, buffers, observation)
+        return self.functional(params, buffers, observation)
 
     __call__ = forward
 

@@ -1,112 +1,39 @@
-"""Past one machine: TorchRL's Ray collectors for one run, and one Ray task per run for sweeps.
+"""One run's collectors as TorchRL Ray workers (``--backend ray``): :class:`RayCollectorGroup`, built by
+:func:`navrl.experiment.factories.make_collector`.
 
-Two ways to use a Ray cluster, both behind an optional extra (``pip install -e .[ray]``):
+The collectors are TorchRL's own Ray workers (``Collector(backend="ray")``, i.e.
+:class:`~torchrl.collectors.distributed.RayCollector`) and policy weights travel through TorchRL's
+:class:`~torchrl.weight_update.RayWeightSyncScheme`; the learner, the ReF-ER memory and the loss stay in the
+driver.  The group adds what this recipe needs on top: trajectory ids that are unique across workers, weight pushes
+that do not stall an asynchronous collection, and restarts of the workers when one dies.
 
-* ``--backend ray`` (:class:`RayCollectorGroup`, built by :func:`navrl.experiment.config.make_collector`): the collectors are
-  TorchRL's own Ray workers (``Collector(backend="ray")``, i.e. :class:`~torchrl.collectors.distributed.RayCollector`)
-  and policy weights travel through TorchRL's :class:`~torchrl.weight_update.RayWeightSyncScheme`; the learner, the
-  ReF-ER memory and the loss stay in the driver.  The group adds what this recipe needs on top: trajectory ids that
-  are unique across workers, weight pushes that do not stall an asynchronous collection, and restarts of the
-  workers when one dies.
-* :func:`run_on_ray`: one :func:`navrl.experiment.single_run.train` per Ray task, for sweeps and the reproduction study, each run
-  writing its own directory.
-
-Nothing here imports Ray at module level, so the core install can import :mod:`navrl.experiment` without it.
+Ray is imported only inside methods (and `navrl.experiment.factories` imports this module only for
+``backend="ray"``), so the core install never needs it.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import os
-import socket
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
 from functools import partial
-from pathlib import Path
-from types import ModuleType
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 
-if TYPE_CHECKING:
-    from navrl.experiment.config import SwimmerConfig
+from .ray_runtime import RayRuntime
 
-__all__ = [
-    "RAY_INSTALL_HINT", "CollectorWorkerError", "RayCollectorGroup", "RayRuntime", "SweepError", "WorkerTag",
-    "require_ray", "run_on_ray",
-]
+__all__ = ["CPUS_PER_WORKER", "CollectorWorkerError", "RayCollectorGroup", "RayWorkerCollector", "WorkerTag"]
 
 log = logging.getLogger(__name__)
 
-RAY_INSTALL_HINT = "pip install -e .[ray]"
 CPUS_PER_WORKER = 1  # one env batch and one policy copy per collector actor: single-threaded work
 RESTART_SEED_STRIDE = 104_729  # env seeds of restarted workers: far from every other worker's seed
 ENDLESS = 2**62  # RayCollector (TorchRL 0.15) treats total_frames=-1 as "zero frames", not as endless
-LOCAL_OBJECT_STORE_BYTES = 256 * 1024**2  # batches are a few hundred kB; Ray's default is 30 % of RAM
 
 
-def require_ray() -> ModuleType:
-    """Import Ray or fail with the command that installs it (Ray is an optional extra of navrl)."""
-    try:
-        import ray
-    except ImportError as err:
-        raise ImportError(
-            f"--backend ray (and run_on_ray) need Ray, which is an optional extra of navrl. Install it with:\n"
-            f"    {RAY_INSTALL_HINT}\n(or: pip install 'ray[default]>=2.61,<2.62'). The default --backend local "
-            f"needs nothing more."
-        ) from err
-    return ray
-
-
-class RayRuntime:
-    """A handle on Ray for one recipe: connect to ``address``, reuse this process's Ray, or start a local instance.
-
-    Why a class and not ``ray.init`` inline: whoever starts Ray must stop it (a recipe run without ``--ray-address``
-    leaves no Ray processes behind), and nobody else may (a test or sweep that initialised Ray keeps it across
-    runs; a restart of the collectors must not take Ray down with it).
-    """
-
-    def __init__(self, address: str | None = None, *, num_cpus: int | None = None) -> None:
-        self.address = address or None
-        self.num_cpus = num_cpus
-        self.owned = False
-
-    def start(self) -> RayRuntime:
-        ray = require_ray()
-        if ray.is_initialized():  # the caller's Ray (a sweep task, a test, a notebook): use it, never stop it
-            return self
-        if self.address is None:
-            # address="local": a fresh instance even when RAY_ADDRESS points elsewhere; no dashboard (it costs a
-            # core's worth of start-up on a laptop; `ray start --head` gives one); a small object store.
-            ray.init(address="local", num_cpus=self.num_cpus, include_dashboard=False,
-                     object_store_memory=LOCAL_OBJECT_STORE_BYTES)
-        else:
-            ray.init(address=self.address)
-        self.owned = True
-        return self
-
-    def stop(self) -> None:
-        if self.owned:
-            import ray
-
-            ray.shutdown()
-            self.owned = False
-
-
-@contextmanager
-def ray_runtime(address: str | None = None, *, num_cpus: int | None = None) -> Iterator[RayRuntime]:
-    """``with ray_runtime(...)``: :class:`RayRuntime` started on entry and stopped (if started here) on exit."""
-    runtime = RayRuntime(address, num_cpus=num_cpus).start()
-    try:
-        yield runtime
-    finally:
-        runtime.stop()
-
-
-# ---------------------------------------------------------------------------------------------------- collectors
 class CollectorWorkerError(RuntimeError):
     """A Ray collector worker died or raised, and the run cannot go on (no restart left, or restarting is futile)."""
 
@@ -365,95 +292,3 @@ class RayCollectorGroup:
         self.restarts += 1
         self.generation += 1
         self._collector = self._build()
-
-
-# ---------------------------------------------------------------------------------------------------- sweeps
-class SweepError(RuntimeError):
-    """Some runs of a sweep failed; ``summaries`` holds the finished runs' (``None`` for failed ones)."""
-
-    def __init__(self, message: str, summaries: list[dict | None], failures: dict[str, str]):
-        super().__init__(message)
-        self.summaries, self.failures = summaries, failures
-
-
-def _train_task(cfg: SwimmerConfig) -> dict:
-    """One sweep run inside a Ray worker: train, and say where its files are."""
-    import ray
-
-    from navrl.experiment.single_run import train
-
-    torch.set_num_threads(cfg.threads)
-    cfg = dataclasses.replace(cfg, progress=False)  # many bars interleaved through Ray's log forwarding: noise
-    run_dir = Path(cfg.out_dir) / cfg.run_name
-    if run_dir.exists() and any(run_dir.iterdir()):
-        # only a retry of this very task gets here (run_on_ray refuses existing runs up front): Ray re-runs a task
-        # whose worker or node died, and the retry continues from the run's last checkpoint
-        cfg = dataclasses.replace(cfg, resume=True)
-    summary = train(cfg)
-    summary["ray"] = {"host": socket.gethostname(), "node_id": ray.get_runtime_context().get_node_id(),
-                      "pid": os.getpid(), "run_dir": str(run_dir.resolve())}
-    return summary
-
-
-def run_on_ray(
-    configs: Sequence[SwimmerConfig],
-    address: str | None = None,
-    *,
-    cpus_per_run: float | None = None,
-    num_cpus: int | None = None,
-    max_retries: int = 2,
-) -> list[dict]:
-    """Train every config, one :func:`navrl.experiment.single_run.train` per Ray task; return their summaries in config order.
-
-    Runs are independent (own seed, own ``<out_dir>/<name>``), so the sweep's wall time divides by the number of
-    runs the cluster holds at once: ``total CPUs // cpus_per_run``.  Each summary gains ``"ray"``: the host, node
-    and process that ran it and its run directory -- on a cluster ``out_dir`` must be on a filesystem every node
-    sees (or the files stay on the node that ran them).
-
-    Args:
-        configs: one :class:`~navrl.experiment.config.SwimmerConfig` per run, ``backend="local"`` (a run's collectors are its
-            own processes on its node; nested Ray collectors would compete with the sweep for CPUs).
-        address: Ray cluster address; ``None`` uses this process's Ray or starts a local instance for the sweep.
-        cpus_per_run: Ray CPUs reserved per run; default ``1 + cfg.workers`` (the learner and its collectors).
-        num_cpus: CPUs of a local instance started here (default: all of this machine's).
-        max_retries: Ray re-runs a task whose worker process or node died this many times; a retry resumes the run
-            from its last checkpoint.  Exceptions raised by ``train`` are not retried.
-
-    Raises:
-        ValueError: two configs write the same run directory, or a config asks for the Ray backend.
-        FileExistsError: a run directory already holds a run and its config does not set ``resume``.
-        SweepError: after every run ended, if some failed (the others' summaries are on the exception).
-    """
-    seen: dict[Path, int] = {}
-    for i, cfg in enumerate(configs):
-        run_dir = (Path(cfg.out_dir) / cfg.run_name).resolve()
-        if run_dir in seen:
-            raise ValueError(f"configs {seen[run_dir]} and {i} both write {run_dir}: give them distinct names")
-        seen[run_dir] = i
-        if cfg.backend != "local":
-            raise ValueError(f"config {i} ({cfg.run_name}) asks for backend={cfg.backend!r}; sweep runs use the "
-                             f"local backend inside their Ray task")
-        if run_dir.exists() and any(run_dir.iterdir()) and not cfg.resume:
-            raise FileExistsError(f"{run_dir} holds a run; set resume=True to continue it or give another name")
-    ray = require_ray()
-    with ray_runtime(address, num_cpus=num_cpus):
-        task = ray.remote(_train_task)
-        refs = [task.options(num_cpus=cpus_per_run if cpus_per_run is not None else 1 + cfg.workers,
-                             max_retries=max_retries, name=f"train:{cfg.run_name}").remote(cfg)
-                for cfg in configs]
-        summaries: list[dict | None] = [None] * len(refs)
-        failures: dict[str, str] = {}
-        index = {ref: i for i, ref in enumerate(refs)}
-        pending = list(refs)
-        while pending:  # wait for every run, so one failure does not hide the others' results
-            done, pending = ray.wait(pending, num_returns=1)
-            i = index[done[0]]
-            try:
-                summaries[i] = ray.get(done[0])
-            except Exception as err:  # noqa: BLE001 -- reported below, with the run it belongs to
-                failures[configs[i].run_name] = f"{type(err).__name__}: {err}"
-                log.error("sweep run %s failed: %s", configs[i].run_name, err)
-    if failures:
-        raise SweepError(f"{len(failures)} of {len(configs)} runs failed: " + "; ".join(
-            f"{name}: {msg.splitlines()[0]}" for name, msg in failures.items()), summaries, failures)
-    return summaries  # type: ignore[return-value]

@@ -1,0 +1,292 @@
+"""The reproduction study's pieces: its runs, their training and evaluation, and its tables and summary.
+
+`recipes/reproduce.py` tells the study top to bottom (train every swimmer x seed, evaluate, draw, export,
+summarise); what each step is built from lives here, the figures in `navrl.experiment.figures`, the wake
+measurement in `navrl.experiment.wake_analysis` and the numbers it is judged against in
+`navrl.experiment.published_results`.  Errors are raised as exceptions; the recipe turns them into its exit
+message.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_record
+
+from .checkpoint import load_checkpoint
+from .config import EVAL_SEED, SwimmerConfig
+from .evaluation import EvaluationResult, evaluate
+from .export import load_policy, tensorboard_scalars
+from .monitor import ResumableTensorboardLogger
+from .policies import naive_policy
+from .published_results import LABELS, LETTER, PUBLISHED, SWIMMERS
+from .schedule import plan_processes, train_in_processes
+
+__all__ = ["evaluate_naive", "evaluate_policy_file", "evaluate_runs", "evaluation_curves", "finite", "make_study_dirs",
+           "mean_std", "parse_overrides", "print_table", "representative_runs", "save_figure", "study_configs",
+           "success_table", "summarize", "train_study", "versus_published", "write_tables"]
+
+#: per swimmer, its runs' evaluations: (config, result) for each seed
+Evaluations = dict[str, list[tuple[SwimmerConfig, EvaluationResult]]]
+
+
+# ---------------------------------------------------------------------------------------------------- the runs
+def parse_overrides(items: list[str]) -> dict:
+    """`NAME=VALUE` pairs as typed `SwimmerConfig` fields (bools: true/false; tuples: comma-separated ints).
+
+    Raises `ValueError` for an item that is not ``NAME=VALUE`` with ``NAME`` a field."""
+    defaults = dataclasses.asdict(SwimmerConfig())
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in defaults:
+            raise ValueError(f"--set {item!r}: expected NAME=VALUE with NAME a SwimmerConfig field")
+        kind = type(defaults[name])
+        if kind is bool:
+            out[name] = text.lower() in ("1", "true", "yes", "on")
+        elif kind is tuple:
+            out[name] = tuple(int(v) for v in text.split(","))
+        else:
+            out[name] = kind(text)
+    return out
+
+
+def study_configs(args: argparse.Namespace) -> dict[str, list[SwimmerConfig]]:
+    """One config per (swimmer, seed): `SwimmerConfig()` defaults, the study's budget, collection in-process."""
+    runs_dir = args.out / "runs"
+    base = dataclasses.replace(SwimmerConfig(), task=args.task, **args.overrides)
+    return {s: [dataclasses.replace(base, sensors=s, seed=args.first_seed + i, episodes=args.episodes, workers=0,
+                                    out_dir=str(runs_dir), name="", resume=args.resume, threads=args.threads,
+                                    progress=not args.no_progress)
+                for i in range(args.seeds)]
+            for s in args.swimmers}
+
+
+def make_study_dirs(out: Path, configs: dict[str, list[SwimmerConfig]], resume: bool) -> Path:
+    """Create ``<out>/figures`` and ``<out>/runs`` (git-ignored: checkpoints are too large to commit); returns the
+    runs folder.  Raises `FileExistsError` if runs of this study are there already and `resume` is not set, so a
+    second study never overwrites the first by accident."""
+    runs_dir = out / "runs"
+    existing = [c.run_name for cfgs in configs.values() for c in cfgs if (runs_dir / c.run_name).exists()]
+    if existing and not resume:
+        raise FileExistsError(f"{runs_dir} already holds runs ({', '.join(existing)}); pass --resume to continue "
+                              "them or choose another --out")
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    (runs_dir / ".gitignore").write_text("# training runs: checkpoints and logs, too large to commit\n*\n")
+    return runs_dir
+
+
+def train_study(configs: dict[str, list[SwimmerConfig]], backend: str, ray_address: str | None,
+                processes: int = 1) -> dict:
+    """Train every run; returns where the training time went: per process its plan, estimate, stacks' wall times
+    and its own wall time (the whole Ray sweep for `ray`).
+
+    Raises `ImportError` (naming the extra to install) for ``ray`` without Ray, and `RuntimeError` naming the runs
+    that failed (the others' checkpoints let ``--resume`` continue)."""
+    runs = [c for cfgs in configs.values() for c in cfgs]
+    if backend == "ray":
+        from navrl.backends.ray_sweep import run_on_ray  # imports Ray only when called
+
+        t = time.perf_counter()
+        run_on_ray(runs, address=ray_address)  # one train() per Ray task, 1 + workers (= 1) Ray CPUs each
+        return {"ray": {"wall_seconds": time.perf_counter() - t}}
+    plans = plan_processes(runs, processes)
+    for i, plan in enumerate(plans):
+        print(f"process {i}: {plan.describe()}", flush=True)
+    return {"processes": train_in_processes(plans)}
+
+
+# ---------------------------------------------------------------------------------------------------- evaluation
+def evaluate_policy_file(path: Path, episodes: int, task: NavigationConfig, keep: int = 30) -> EvaluationResult:
+    """The exported policy on the common evaluation episodes of `task` (the batch `train` uses: one env of
+    `episodes` swimmers up to 2,500, so these are the episodes of the run's own final evaluation)."""
+    policy, payload = load_policy(path)
+    env = CylinderNavigationEnv(min(episodes, 2500), sensors=payload["sensors"], config=task)
+    return evaluate(env, policy, episodes, seed=EVAL_SEED, keep_trajectories=keep)
+
+
+def evaluate_naive(episodes: int, task: NavigationConfig, keep: int = 30) -> EvaluationResult:
+    """The naive heading (straight at the target) on the same common evaluation episodes."""
+    env = CylinderNavigationEnv(min(episodes, 2500), sensors="flow_blind", config=task)
+    return evaluate(env, naive_policy(), episodes, seed=EVAL_SEED, keep_trajectories=keep)
+
+
+def evaluate_runs(configs: dict[str, list[SwimmerConfig]], runs_dir: Path, episodes: int, task: NavigationConfig
+                  ) -> tuple[list[dict], Evaluations, dict[str, list[tuple[int, torch.Tensor]]]]:
+    """Every trained run on `episodes` common evaluation episodes: (one row per run for the tables, each
+    swimmer's (config, result) pairs, each swimmer's (seed, training returns) for the training curves)."""
+    rows, evals, records = [], {}, {}
+    for swimmer, cfgs in configs.items():
+        for cfg in cfgs:
+            run_dir = runs_dir / cfg.run_name
+            res = evaluate_policy_file(run_dir / "policy.pt", episodes, task)
+            summary = json.loads((run_dir / "summary.json").read_text())
+            returns = load_checkpoint(run_dir / "checkpoint.pt", kind="training")["record"]["returns"]
+            evals.setdefault(swimmer, []).append((cfg, res))
+            records.setdefault(swimmer, []).append((cfg.seed, returns))
+            tt = res.trip_time_stats()["mean"]
+            rows.append({"swimmer": swimmer, "seed": cfg.seed, "run": cfg.run_name,
+                         "success_rate": res.success_rate, "outcomes": res.failure_breakdown(),
+                         "trip_time_mean": tt if math.isfinite(tt) else None,
+                         "evaluation_episodes": res.episodes, "training_episodes": summary["episodes"],
+                         "transitions": summary["frames"], "gradient_steps": summary["gradient_steps"],
+                         "training_backend": summary.get("backend", "local")})
+    return rows, evals, records
+
+
+def mean_std(values: list[float]) -> tuple[float, float | None]:
+    """Mean and sample standard deviation (ddof = 1; None for a single value)."""
+    a = np.asarray(values, dtype=float)
+    return float(a.mean()), (float(a.std(ddof=1)) if a.size > 1 else None)
+
+
+def success_table(naive: EvaluationResult, evals: Evaluations) -> dict[str, dict]:
+    """Per policy (naive first, then each swimmer): runs, episodes, success mean and std over seeds."""
+    table = {"naive": {"runs": 1, "episodes": naive.episodes, "success_mean": naive.success_rate,
+                       "success_std": None}}
+    for swimmer, pairs in evals.items():
+        m, s = mean_std([res.success_rate for _, res in pairs])
+        table[swimmer] = {"runs": len(pairs), "episodes": sum(res.episodes for _, res in pairs), "success_mean": m,
+                          "success_std": s}
+    return table
+
+
+def representative_runs(
+    evals: Evaluations, runs_dir: Path
+) -> tuple[dict[str, tuple[EvaluationResult, str]], dict[str, tuple[TensorDictModuleBase, str]]]:
+    """Each swimmer's median-success seed, the run its figures show: (its evaluation and a note, its policy and a
+    note), per swimmer."""
+    representative, policies = {}, {}
+    for swimmer, pairs in evals.items():
+        cfg, res = sorted(pairs, key=lambda p: p[1].success_rate)[len(pairs) // 2]
+        representative[swimmer] = (res, f"(seed {cfg.seed}, median of {len(pairs)})")
+        policies[swimmer] = (load_policy(runs_dir / cfg.run_name / "policy.pt")[0], f"seed {cfg.seed}")
+    return representative, policies
+
+
+def evaluation_curves(configs: dict[str, list[SwimmerConfig]], runs_dir: Path
+                      ) -> dict[str, list[tuple[int, list[tuple[int, float]]]]]:
+    """Each run's periodic-evaluation success rate read back from its TensorBoard files: per swimmer, (seed,
+    [(training episode, success rate), ...]) for every seed."""
+    return {swimmer: [(cfg.seed, tensorboard_scalars(runs_dir / "tensorboard" / cfg.run_name, "eval/success_rate"))
+                      for cfg in cfgs] for swimmer, cfgs in configs.items()}
+
+
+# ---------------------------------------------------------------------------------------------------- outputs
+def save_figure(fig, path: Path, logger: ResumableTensorboardLogger, tag: str) -> Path:
+    """Write the figure as PNG and log it to TensorBoard under ``study/<tag>`` (which closes it)."""
+    fig.savefig(path, dpi=110)
+    logger.log_figure(f"study/{tag}", fig, step=0)  # closes the figure
+    return path
+
+
+def versus_published(table: dict[str, dict]) -> dict[str, dict]:
+    """Ours minus the published mean, in percentage points and in units of the published std over trainings;
+    `beyond_two_std` flags the differences the README must explain."""
+    out = {}
+    for name, row in table.items():
+        mean, std = PUBLISHED[name]
+        diff = 100 * row["success_mean"] - mean
+        out[name] = {"difference_points": diff, "difference_in_published_std": diff / std,
+                     "beyond_two_std": abs(diff) > 2 * std}
+    return out
+
+
+def summarize(args: argparse.Namespace, command: list[str], configs: dict[str, list[SwimmerConfig]],
+              task: NavigationConfig, *, table: dict[str, dict], runs: list[dict], naive: EvaluationResult,
+              wake: dict, figures: dict[str, Path], outputs: dict[str, str], wall_seconds: dict) -> dict:
+    """Everything the study found, machine-readable (``summary.json``): its settings, where the time went, ours
+    beside the letter's and the published success rates, every run, the checks the README states, and the files."""
+    out: Path = args.out
+    order = [n for n in ("naive", *SWIMMERS) if n in table]
+    means = [table[n]["success_mean"] for n in order]
+    first = next(iter(configs.values()))
+    return {
+        "study": {"swimmers": list(configs), "seeds": [c.seed for c in first],
+                  "training_episodes": args.episodes, "evaluation_episodes_per_run": args.eval_episodes,
+                  "naive_episodes": args.naive_episodes, "evaluation_seed": EVAL_SEED, "quick": args.quick,
+                  "backend": args.backend, "processes": args.processes, "task": task_record(task),
+                  "overrides": {k: (list(v) if isinstance(v, tuple) else v) for k, v in args.overrides.items()},
+                  "config": dataclasses.asdict(first[0]), "command": command,
+                  "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
+        "wall_seconds": wall_seconds,
+        "letter_percent": {n: {"value": LETTER[n][0], "states": LETTER[n][1]} for n in order},
+        "published_percent": {n: {"mean": PUBLISHED[n][0], "std": PUBLISHED[n][1]} for n in order},
+        "versus_published": versus_published(table),
+        "swimmers": table,
+        "runs": runs,
+        "naive": naive.summary(),
+        "checks": {"ordering_" + "<".join(order): all(a < b for a, b in zip(means, means[1:], strict=False)),
+                   "velocity_mean_at_least_95_percent": table.get("velocity", {}).get("success_mean", 0.0) >= 0.95},
+        "wake_convection_speed": wake,
+        "figures": {k: str(v.relative_to(out)) for k, v in figures.items()},
+        "outputs": outputs,
+    }
+
+
+def finite(obj):
+    """NaN/inf floats as None, recursively (strict JSON has no NaN; e.g. the trip time of a run with no success)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite(v) for v in obj]
+    return obj
+
+
+def write_tables(out: Path, runs: list[dict], table: dict[str, dict]) -> None:
+    """``runs.csv`` (one row per run) and ``swimmers.csv`` (mean ± std over seeds beside the letter's and the
+    published values)."""
+    with open(out / "runs.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["swimmer", "seed", "success_rate", "exit", "collision", "timeout", "trip_time_mean",
+                    "training_episodes", "transitions", "gradient_steps"])
+        for r in runs:
+            o = r["outcomes"]
+            w.writerow([r["swimmer"], r["seed"], f"{r['success_rate']:.5f}", f"{o['exit']:.5f}",
+                        f"{o['collision']:.5f}", f"{o['timeout']:.5f}",
+                        "" if r["trip_time_mean"] is None else f"{r['trip_time_mean']:.3f}",
+                        r["training_episodes"], r["transitions"], r["gradient_steps"]])
+    with open(out / "swimmers.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["swimmer", "runs", "evaluation_episodes", "success_mean_percent", "success_std_percent",
+                    "letter_percent", "letter_states", "published_mean_percent", "published_std_percent",
+                    "difference_in_published_std"])
+        gaps = versus_published(table)
+        for name, row in table.items():
+            std = row["success_std"]
+            w.writerow([name, row["runs"], row["episodes"], f"{100 * row['success_mean']:.2f}",
+                        "" if std is None else f"{100 * std:.2f}", LETTER[name][0], LETTER[name][1],
+                        PUBLISHED[name][0], PUBLISHED[name][1], f"{gaps[name]['difference_in_published_std']:.2f}"])
+
+
+def print_table(table: dict[str, dict], summary: dict) -> None:
+    """The success table, the checks and the wall times, for the terminal."""
+    print(f"\ntask: {summary['study']['task']['name']}")
+    print(f"{'swimmer':12s} {'ours (mean ± std over seeds)':>30s} {'letter':>12s} {'published':>13s} {'gap/std':>8s}")
+    gaps = summary["versus_published"]
+    for name, row in table.items():
+        std = "" if row["success_std"] is None else f" ± {100 * row['success_std']:.1f}"
+        ours = f"{100 * row['success_mean']:.1f}{std} % ({row['runs']} run{'s' if row['runs'] > 1 else ''})"
+        published = f"{PUBLISHED[name][0]:g} ± {PUBLISHED[name][1]:g} %"
+        print(f"{LABELS[name]:12s} {ours:>30s} {LETTER[name][1]:>12s} {published:>13s} "
+              f"{gaps[name]['difference_in_published_std']:+8.1f}")
+    for check, ok in summary["checks"].items():
+        print(f"{check}: {'yes' if ok else 'NO'}")
+    w = summary["wall_seconds"]
+    print(f"wake convection speed {summary['wake_convection_speed']['speed']:.3f} U∞; wall time {w['total'] / 60:.1f} "
+          f"min (training {w['training_total'] / 60:.1f}, evaluation {w['evaluation'] / 60:.1f}, figures "
+          f"{w['figures'] / 60:.1f})")
