@@ -4,7 +4,7 @@ and the learner's gradient-step rate it has to be compared with.
     python benchmarks/bench_ray.py [--seconds 8] [--workers 1 2] [--sensors velocity] [--compile]
 
 Why these numbers: with V-RACER the learner consumes F transitions per gradient step, so a run is learner-bound
-as soon as its collectors deliver more than F x (gradient steps/s); the README's scaling paragraph reasons from
+as soon as its collectors deliver more than F x (gradient steps/s); docs/benchmarks.md (Ray) reasons from
 exactly these three measurements.
 
 Each collection row is the recipe's own collector (`navrl.experiment.factories.make_collector`, the default

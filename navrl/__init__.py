@@ -9,38 +9,9 @@
 The algorithm's pieces are re-exported here: ``from navrl import ReFERReplayBuffer, VRACERLoss``.
 """
 
-from .vracer import (
-    ActorCritic,
-    ActorCriticNet,
-    DistinctUniformSampler,
-    EpisodeStorage,
-    EpisodeWriter,
-    ObservationNormalizer,
-    RedrawnNormal,
-    ReFERKeys,
-    ReFERReplayBuffer,
-    VRACERLoss,
-    VRACERTrainer,
-    evaluate_policy,
-    make_actor_critic,
-    sample_distinct,
-)
+from . import vracer as _vracer
+from .vracer import *  # noqa: F403 - the algorithm's public names, listed once in navrl.vracer
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "ActorCritic",
-    "ActorCriticNet",
-    "DistinctUniformSampler",
-    "EpisodeStorage",
-    "EpisodeWriter",
-    "ObservationNormalizer",
-    "ReFERKeys",
-    "ReFERReplayBuffer",
-    "RedrawnNormal",
-    "VRACERLoss",
-    "VRACERTrainer",
-    "evaluate_policy",
-    "make_actor_critic",
-    "sample_distinct",
-]
+__all__ = list(_vracer.__all__)

@@ -24,11 +24,11 @@ from pathlib import Path
 import torch
 
 from envs.navigation import TASKS, task_record
-from envs.navigation.render import _plt, draw_flow
+from envs.navigation.render import draw_flow, pyplot
 from navrl.experiment.checkpoint import CheckpointError
 from navrl.experiment.evaluation import evaluate
 from navrl.experiment.export import env_for, load_policy
-from navrl.planning import CYLINDER, extract_path, oracle_policy, sample_episodes
+from navrl.planning import cylinder_of, extract_path, oracle_policy, sample_episodes
 from navrl.planning.evaluate import solve_targets, t_opt
 
 COMPARE_SEED = 5_150_000
@@ -44,14 +44,14 @@ def quantiles(x: torch.Tensor) -> dict[str, float]:
 
 def plot_pairs(flow, config, picks, eps, plans, rl, oracle, topt, path_dt: float = 0.02):
     """RL (black) and optimal (red: continuous path, dashed: oracle through the env) for the picked episodes."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, len(picks), figsize=(5.2 * len(picks), 4.6))
     for ax, (label, i) in zip(axes, picks, strict=True):
         k = int(eps["plan"][i])
         t0 = float(eps["phase"][i])
         draw_flow(ax, flow, t0, config, alpha=0.55)
         path = extract_path(plans[k], flow, eps["start"][i : i + 1], eps["phase"][i : i + 1], dt=path_dt,
-                            max_time=plans[k].max_trip, obstacles=(CYLINDER,))
+                            max_time=plans[k].max_trip, obstacles=(cylinder_of(config),))
         p = path["path"][:, 0].cpu()
         p = p[: int(torch.isfinite(p).all(-1).sum())]
         ax.plot(p[:, 0], p[:, 1], "-", color="#d7191c", lw=1.8,
@@ -96,16 +96,17 @@ def main(argv: list[str] | None = None) -> int:
     env = env_for(payload, min(n, 2500), device=args.device, task=args.task)
     task = env.config
     flow = env.flow
-    eps = sample_episodes(args.targets, per_target, flow.shedding_period, args.seed)
+    eps = sample_episodes(args.targets, per_target, flow.shedding_period, args.seed, config=task)
     start = time.perf_counter()
-    plans = solve_targets(flow, eps["targets"], args.cache, spacing=args.spacing, target_radius=task.success_radius)
+    plans = solve_targets(flow, eps["targets"], args.cache, config=task, spacing=args.spacing)
     solve_s = time.perf_counter() - start
     topt = t_opt(plans, eps)
     finite = torch.isfinite(topt)
 
     fixed = {"start": eps["start"], "target": eps["target"], "start_time": eps["phase"]}
     rl = evaluate(env, policy, n, seed=args.seed, fixed=fixed, keep_trajectories=n)
-    oracle = evaluate(env, oracle_policy(plans, flow), n, seed=args.seed, fixed=fixed, keep_trajectories=n)
+    oracle_pi = oracle_policy(plans, flow, dt=task.dt, capture_dt=task.dt)  # its Euler steps are the task's
+    oracle = evaluate(env, oracle_pi, n, seed=args.seed, fixed=fixed, keep_trajectories=n)
     both = rl.success & oracle.success & finite
     rl_only_fail = ~rl.success & oracle.success & finite
     res = {

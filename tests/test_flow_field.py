@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from envs.flow.field import NAVIGATION_AREA, FlowField, FlowFieldError, default_dataset_path, write_dataset
+from envs.flow.field import FlowField, FlowFieldError, default_dataset_path, write_dataset
+from envs.navigation.config import NavigationConfig
+
+NAVIGATION_AREA = NavigationConfig().area  # the task's area, defined once in the navigation config
 
 
 def _attrs(period: float) -> dict:

@@ -4,7 +4,7 @@ The issue asks for oracle Euler rollouts (Δt = 0.3) that reach the target in �
 finite T_opt, with median trip time within 3 % of T_opt. Measured: the success holds; the 3 % holds against the
 optimum of the same (Euler) dynamics, from the discrete DP, but not against the continuous-time T_opt, because the
 Euler dynamics' own optimum lies 1–11 % above the continuous one depending on the target (see
-docs/README_planner_section.md). The slow tests assert exactly that split.
+docs/planner.md). The slow tests assert exactly that split.
 """
 
 from __future__ import annotations

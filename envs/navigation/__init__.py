@@ -1,10 +1,11 @@
 """The navigation task: point swimmers crossing the cylinder wake, as TorchRL and gymnasium environments."""
 
 from .config import ARRIVAL_RULES, TASKS, NavigationConfig, task_name, task_numbers, task_preset, task_record
+from .dynamics import COLLISION, EXIT, FAILURE_NAMES, NONE, SUCCESS, TIMEOUT, Outcome
 from .env import INFO_KEYS, CylinderNavigationEnv
 from .gym_env import CylinderWakeEnv
 from .sensors import FlowProbe, RelativePosition, Sensor, SensorReading, register_sensor_set, sensor_set_names
-from .swimmers import COLLISION, EXIT, FAILURE_NAMES, NONE, TIMEOUT, SwimmerBatch
+from .swimmers import SwimmerBatch
 
 __all__ = [
     "ARRIVAL_RULES",
@@ -19,6 +20,8 @@ __all__ = [
     "FAILURE_NAMES",
     "INFO_KEYS",
     "NONE",
+    "Outcome",
+    "SUCCESS",
     "TIMEOUT",
     "CylinderNavigationEnv",
     "FlowProbe",

@@ -1,23 +1,22 @@
 """The physics of the task for a batch of swimmers, as plain torch tensors (no TorchRL, no gymnasium).
 
 Both the TorchRL env and the gymnasium env wrap this one class, so the dynamics, reward and termination rules
-exist once. Every operation is over the whole batch; finished swimmers stay frozen until they are reset.
+exist once; the Euler step, its judgement and the disk draws are `dynamics`' functions, which the planner's rollout
+calls too. Every operation is over the whole batch; finished swimmers stay frozen until they are reset.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
 
 from ..flow.field import FlowField
 from .config import NavigationConfig
+from .dynamics import COLLISION, EXIT, FAILURE_NAMES, NONE, TIMEOUT, euler_step, flow_time, judge_step, sample_disk
 from .sensors import Sensor, SensorReading
 
-#: failure codes reported per episode
-NONE, EXIT, COLLISION, TIMEOUT = 0, 1, 2, 3
-FAILURE_NAMES = {NONE: "none", EXIT: "exit", COLLISION: "collision", TIMEOUT: "timeout"}
+__all__ = ["COLLISION", "EXIT", "FAILURE_NAMES", "NONE", "TIMEOUT", "SwimmerBatch"]  # codes: see dynamics.Outcome
 
 
 class SwimmerBatch:
@@ -67,8 +66,6 @@ class SwimmerBatch:
         self.truncated = torch.zeros(n, dtype=torch.bool, device=self.device)
         self.success = torch.zeros(n, dtype=torch.bool, device=self.device)
         self.failure = z(n, dtype=torch.int64)
-        cx0, cx1, cy0, cy1 = config.area
-        self._area = (cx0, cx1, cy0, cy1)
 
     # ------------------------------------------------------------------ episodes
     @property
@@ -79,18 +76,11 @@ class SwimmerBatch:
     @property
     def time(self) -> torch.Tensor:
         """Flow time t_n = t_0 + n Δt of every swimmer."""
-        return self.t0 + self.steps.to(torch.float32) * self.config.dt
+        return flow_time(self.t0, self.steps, self.config.dt)
 
     @property
     def trip_time(self) -> torch.Tensor:
         return self.steps.to(torch.float32) * self.config.dt
-
-    def _disk(self, k: int, center: tuple[float, float], radius: float) -> torch.Tensor:
-        """k points uniform over the area of a disk."""
-        u = torch.rand(k, 2, generator=self.generator, device=self.device)
-        r = radius * u[:, 0].sqrt()
-        phi = 2 * math.pi * u[:, 1]
-        return torch.stack([center[0] + r * phi.cos(), center[1] + r * phi.sin()], dim=-1)
 
     def reset(
         self,
@@ -108,8 +98,8 @@ class SwimmerBatch:
         k = idx.numel()
         if k == 0:
             return
-        draw_start = self._disk(k, cfg.start_center, cfg.start_radius)
-        draw_target = self._disk(k, cfg.target_center, cfg.target_radius)
+        draw_start = sample_disk(k, cfg.start_center, cfg.start_radius, self.generator, self.device)
+        draw_target = sample_disk(k, cfg.target_center, cfg.target_radius, self.generator, self.device)
         if cfg.random_phase:
             draw_t0 = torch.rand(k, generator=self.generator, device=self.device) * self.phase_period
         else:
@@ -146,25 +136,21 @@ class SwimmerBatch:
         active = ~self.done
         u = self.samples[:, self._iu]
         v = self.samples[:, self._iv]
-        vel = torch.stack([cfg.swim_speed * heading.cos() + u, cfg.swim_speed * heading.sin() + v], dim=-1)
-        new_pos = torch.where(active.unsqueeze(-1), self.position + cfg.dt * vel, self.position)
+        moved = euler_step(self.position, heading, u, v, cfg.dt, cfg.swim_speed)
+        new_pos = torch.where(active.unsqueeze(-1), moved, self.position)
         steps = self.steps + active.to(torch.int64)
-        t_new = self.t0 + steps.to(torch.float32) * cfg.dt
-        new_samples = self.flow.sample(new_pos[:, 0], new_pos[:, 1], t_new)
+        new_samples = self.flow.sample(new_pos[:, 0], new_pos[:, 1], flow_time(self.t0, steps, cfg.dt))
 
-        dist = (new_pos - self.target).norm(dim=-1)
-        x, y = new_pos[:, 0], new_pos[:, 1]
-        x0, x1, y0, y1 = self._area
-        if cfg.arrival == "segment":  # closest approach of the swept segment X_n -> X_{n+1} to the target
-            seg = new_pos - self.position
-            rel = self.target - self.position
-            s = ((rel * seg).sum(-1) / seg.square().sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
-            arrival_dist = (rel - s.unsqueeze(-1) * seg).norm(dim=-1)
-        else:
-            arrival_dist = dist
-        success = active & (arrival_dist < cfg.success_radius)
-        collision = active & ~success & (x * x + y * y < cfg.cylinder_radius**2)
-        exited = active & ~success & ~collision & ((x < x0) | (x > x1) | (y < y0) | (y > y1))
+        success, collision, exited, dist = judge_step(
+            self.position,
+            new_pos,
+            self.target,
+            success_radius=cfg.success_radius,
+            area=cfg.area,
+            cylinder_radius=cfg.cylinder_radius,
+            arrival=cfg.arrival,
+        )
+        success, collision, exited = active & success, active & collision, active & exited
         terminated = success | collision | exited
         truncated = active & ~terminated & (steps >= cfg.max_steps)
         end_dist = torch.where(success, torch.zeros_like(dist), dist) if cfg.exact_total_reward else dist

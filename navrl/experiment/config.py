@@ -23,12 +23,12 @@ class SwimmerConfig:
     """Every hyper-parameter of one training run.
 
     Defaults: the letter's task and network, with four V-RACER values tuned so that a velocity swimmer trains in
-    about half an hour on two CPU cores (lr, N, N_min and F; see the README, "Training").  `--paper` restores
+    about half an hour on two CPU cores (lr, N, N_min and F; see docs/training.md).  `--paper` restores
     the letter's values (`PAPER`) for all four.
     """
 
     # what is trained
-    sensors: str = field(default="velocity", metadata={"help": "sensor set (see README, sensor table)"})
+    sensors: str = field(default="velocity", metadata={"help": "sensor set (see docs/environment.md, sensor sets)"})
     task: str = field(default="letter", metadata={"help": "task preset: letter (success within D/12) or published "
                                                           "(the Nature Communications version: D/6)",
                                                   "choices": tuple(TASKS)})

@@ -84,7 +84,7 @@ def check_backend(cfg: SwimmerConfig) -> None:
 
 def make_collector(cfg: SwimmerConfig, policy, seed: int):
     """In-process `Collector` for workers = 0, else a multi-process collector with atomic weight sync; with
-    `backend="ray"`, TorchRL's Ray collector workers (see `navrl.backends.ray.RayCollectorGroup`)."""
+    `backend="ray"`, TorchRL's Ray collector workers (see `navrl.backends.ray_collectors.RayCollectorGroup`)."""
     from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
     from torchrl.weight_update import SharedMemWeightSyncScheme
 

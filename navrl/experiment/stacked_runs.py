@@ -35,7 +35,7 @@ from navrl.experiment.config import SwimmerConfig
 from navrl.experiment.factories import make_buffer, make_collector, make_network, observation_dim
 from navrl.experiment.run import Run
 from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
-from navrl.vracer.learner import gradient_steps_owed, step_diagnostics
+from navrl.vracer.learner import observe_batch, step_diagnostics
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import actor_critic_modules
 from navrl.vracer.replay import ReFERReplayBuffer
@@ -198,10 +198,8 @@ class MultiRunTrainer:
             with r.rng:
                 data: TensorDictBase = next(r.iterator)
             self.bar_update(r.run.record_batch(data))
-            r.buffer.extend(data)
-            r.frames += data.numel()
-            r.owed = gradient_steps_owed(r.buffer, r.frames, r.steps_done, r.cfg.warmup_frames,
-                                         r.cfg.frames_per_gradient_step)
+            r.frames, r.owed = observe_batch(r.buffer, data, r.frames, r.steps_done, r.cfg.warmup_frames,
+                                             r.cfg.frames_per_gradient_step)
 
     def learn(self) -> int:
         """The owed gradient steps, stacked: step i advances every live run owing more than i.  Returns the

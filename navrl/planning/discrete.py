@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
+from envs.navigation.config import NavigationConfig
+
 from .geometry import Disk, Grid, Obstacle, obstacle_mask, point_blocked
 from .interpolation import grid_cell
 from .velocity import as_velocity
@@ -107,6 +109,7 @@ def _bilinear(w: torch.Tensor, grid: Grid, blocked: torch.Tensor, x: torch.Tenso
 
 def _bellman(w_next, grid, blocked, target, obstacles, x, y, u, v, dt, speed, angles):
     """(W, argmin heading) of one backward step at points (*S) given W_{n+1} on the grid."""
+    # the env's Euler step (envs.navigation.dynamics.euler_step) regrouped for a fan of headings: drift once per node
     px, py = x + dt * u, y + dt * v
     rx, ry = target.x - px, target.y - py
     capture = (torch.hypot(rx, ry) - speed * dt).abs() < target.radius
@@ -130,9 +133,9 @@ def solve_discrete(
     obstacles: Sequence[Obstacle] = (),
     *,
     t0: float = 0.0,
-    dt: float = 0.3,
-    speed: float = 0.8,
-    n_steps: int = 400,
+    dt: float = NavigationConfig().dt,
+    speed: float = NavigationConfig().swim_speed,
+    n_steps: int = NavigationConfig().max_steps,
     n_headings: int = 64,
     chunk_nodes: int = 8192,
     dtype: torch.dtype = torch.float32,

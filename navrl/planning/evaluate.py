@@ -12,22 +12,36 @@ bounds the true optimum from above and so checks the solver's T.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
-from .oracle import OracleHeading
-from .rollout import euler_rollout, extract_path
-from .time_to_reach import TimeToReach
-from .wake import CYLINDER, ENV_DT, ENV_MAX_STEPS, SWIM_SPEED, sample_episodes, solve_wake_target
+from envs.navigation.config import NavigationConfig
 
+from .oracle import OracleHeading
+from .rollout import HIT_OBSTACLE, LEFT_AREA, RUNNING, euler_rollout, extract_path
+from .time_to_reach import TimeToReach
+from .wake import DEFAULT_TASK, cylinder_of, draw_disk, sample_episodes, solve_wake_target, start_disk_of, wake_grid
+
+#: the oracle variants scored, as `OracleHeading` keywords; a capture_dt that is not None means "capture on": the
+#: rule looks one env step ahead, so `oracle_for` sets it (and the lookahead's step) to the task's Δt
 VARIANTS = {
     "gradient": {"mode": "gradient", "capture_dt": None},
-    "gradient+capture": {"mode": "gradient", "capture_dt": ENV_DT},
-    "lookahead+capture": {"mode": "lookahead", "capture_dt": ENV_DT},
+    "gradient+capture": {"mode": "gradient", "capture_dt": DEFAULT_TASK.dt},
+    "lookahead+capture": {"mode": "lookahead", "capture_dt": DEFAULT_TASK.dt},
 }
+
+
+def oracle_for(plans: Sequence[TimeToReach], flow, variant: dict, config: NavigationConfig = DEFAULT_TASK
+               ) -> OracleHeading:
+    """The oracle of one variant on the task `config`: its Euler steps (lookahead, capture) are the task's Δt."""
+    kw = {**variant, "dt": config.dt}
+    if kw.get("capture_dt") is not None:
+        kw["capture_dt"] = config.dt
+    return OracleHeading(plans, flow, **kw)
 
 
 def t_opt(plans: Sequence[TimeToReach], episodes: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -47,7 +61,8 @@ def _quantiles(x: torch.Tensor) -> dict[str, float]:
     return {"p10": float(q[0]), "median": float(q[1]), "p90": float(q[2])}
 
 
-def path_times(flow, plans: Sequence[TimeToReach], episodes: dict[str, torch.Tensor], dt: float = 0.02) -> torch.Tensor:
+def path_times(flow, plans: Sequence[TimeToReach], episodes: dict[str, torch.Tensor], dt: float = 0.02,
+               config: NavigationConfig = DEFAULT_TASK) -> torch.Tensor:
     """Arrival time of the continuous-time feedback path of every episode (+inf where it does not arrive).
 
     A realised trajectory of the true dynamics, so an upper bound on the true optimum; on the wake it is ~4 %
@@ -58,7 +73,7 @@ def path_times(flow, plans: Sequence[TimeToReach], episodes: dict[str, torch.Ten
         idx = torch.nonzero(episodes["plan"] == k).reshape(-1)
         if idx.numel():
             r = extract_path(p, flow, episodes["start"][idx], episodes["phase"][idx], dt=dt, max_time=p.max_trip,
-                             obstacles=(CYLINDER,))
+                             obstacles=(cylinder_of(config),))
             out[idx] = r["arrival"].cpu()
     return out
 
@@ -69,14 +84,21 @@ def evaluate_oracle(
     episodes: dict[str, torch.Tensor],
     variants: dict[str, dict] | None = None,
     paths: bool = True,
+    config: NavigationConfig = DEFAULT_TASK,
 ) -> dict:
     """Euler-rollout every episode under each oracle variant; ratios T_oracle / T_opt over the successes.
 
-    Two yardsticks: "hj", the solver's T_opt (the grid value); and, with `paths`, "best" = min(T_hj, T_path), where
-    T_path is the continuous feedback path's arrival time (`path_times`). Success rates count episodes with a
-    finite T_hj. Returns {"t_opt": stats, "variants": {name: {...}}, "paths": {...}}.
+    The rollouts are the env's dynamics for the task `config` (default: the letter's), which must be the task the
+    plans were solved for (their end radius is its success radius). Two yardsticks: "hj", the solver's T_opt (the
+    grid value); and, with `paths`, "best" = min(T_hj, T_path), where T_path is the continuous feedback path's
+    arrival time (`path_times`). Success rates count episodes with a finite T_hj. Returns {"t_opt": stats,
+    "variants": {name: {...}}, "paths": {...}}.
     """
     variants = variants if variants is not None else VARIANTS
+    radii = {p.target.radius for p in plans}
+    if radii != {config.success_radius}:
+        raise ValueError(f"the plans were solved for end radii {sorted(radii)}, but the task's success radius is "
+                         f"{config.success_radius}: pass the plans' task as config")
     topt = t_opt(plans, episodes)
     finite = torch.isfinite(topt)
     out: dict = {"n_episodes": int(topt.numel()), "n_finite": int(finite.sum()),
@@ -84,7 +106,7 @@ def evaluate_oracle(
                  "variants": {}}
     yardsticks = {"hj": topt}
     if paths:
-        tp = path_times(flow, plans, episodes)
+        tp = path_times(flow, plans, episodes, config=config)
         reached = torch.isfinite(tp) & finite
         out["paths"] = {"n": int(finite.sum()), "reached": int(reached.sum()),
                         **{f"ratio_{k}": v for k, v in _quantiles(tp[reached] / topt[reached]).items()}}
@@ -92,17 +114,16 @@ def evaluate_oracle(
     dev = plans[0].device
     start, target, phase = (episodes[k].to(dev) for k in ("start", "target", "phase"))
     for name, kw in variants.items():
-        oracle = OracleHeading(plans, flow, **kw)
+        oracle = oracle_for(plans, flow, kw, config)
         t0 = time.perf_counter()
-        res = euler_rollout(oracle.heading, flow, start, target, phase, dt=ENV_DT, speed=SWIM_SPEED,
-                            max_steps=ENV_MAX_STEPS, obstacles=(CYLINDER,), target_radius=plans[0].target.radius)
+        res = euler_rollout(oracle.heading, flow, start, target, phase, config=config)
         trip = res.trip_time.cpu()
         ok = res.success.cpu() & finite
         status = res.status.cpu()[finite]
         entry = {
             "success_rate": float(ok.sum()) / max(int(finite.sum()), 1),
-            "failures": {"truncated": int((status == 0).sum()), "left_area": int((status == 2).sum()),
-                         "hit_cylinder": int((status == 3).sum())},
+            "failures": {"truncated": int((status == RUNNING).sum()), "left_area": int((status == LEFT_AREA).sum()),
+                         "hit_cylinder": int((status == HIT_OBSTACLE).sum())},
             "wall_s": time.perf_counter() - t0,
         }
         for yname, ref in yardsticks.items():
@@ -114,7 +135,7 @@ def evaluate_oracle(
 
 def discrete_crosscheck(
     flow, plan: TimeToReach, *, n_steps: int = 215, n_phases: int = 15, starts_per_phase: int = 8, seed: int = 0,
-    oracle_kwargs: dict | None = None, progress: bool = False,
+    oracle_kwargs: dict | None = None, progress: bool = False, config: NavigationConfig = DEFAULT_TASK,
 ) -> dict:
     """Same-dynamics yardstick for one target: exact DP on the Euler dynamics along one time chain t_n = n Δt.
 
@@ -125,31 +146,29 @@ def discrete_crosscheck(
     the discrete optimum (T_oracle / T_dp_roll).
     """
     from .discrete import solve_discrete
-    from .wake import START_DISK, sample_disk, wake_grid
 
     if n_phases >= n_steps:
         raise ValueError("the chain must be longer than the number of start phases")
     t0 = time.perf_counter()
-    dp = solve_discrete(flow, plan.target, wake_grid(plan.grid.dx), (CYLINDER,), t0=0.0, dt=ENV_DT,
-                        speed=plan.speed, n_steps=n_steps, progress=progress)
+    dp = solve_discrete(flow, plan.target, wake_grid(plan.grid.dx, config=config), (cylinder_of(config),), t0=0.0,
+                        dt=config.dt, speed=plan.speed, n_steps=n_steps, progress=progress)
     dp_s = time.perf_counter() - t0
     g = torch.Generator().manual_seed(seed)
     ns = torch.arange(n_phases).repeat_interleave(starts_per_phase)
-    start = sample_disk(START_DISK, ns.numel(), g).to(plan.values.dtype)
-    phase = ns.double() * ENV_DT
+    start = draw_disk(start_disk_of(config), ns.numel(), g).to(plan.values.dtype)
+    phase = ns.double() * config.dt
     tgt = torch.tensor(plan.target.center, dtype=start.dtype).expand(ns.numel(), 2)
     t_dp = torch.empty(ns.numel(), dtype=torch.float64)
     for m in range(n_phases):
         sel = ns == m
         t_dp[sel] = dp.value(start[sel, 0], start[sel, 1], m).double()
     radius = plan.target.radius
-    roll = euler_rollout(dp.policy, flow, start, tgt, phase, max_steps=n_steps - n_phases, obstacles=(CYLINDER,),
+    roll = euler_rollout(dp.policy, flow, start, tgt, phase, config=config, max_steps=n_steps - n_phases,
                          target_radius=radius)
-    oracle = OracleHeading([plan], flow, **(oracle_kwargs or VARIANTS["lookahead+capture"]))
-    orc = euler_rollout(oracle.heading, flow, start, tgt, phase, max_steps=ENV_MAX_STEPS, obstacles=(CYLINDER,),
-                        target_radius=radius)
+    oracle = oracle_for([plan], flow, oracle_kwargs or VARIANTS["lookahead+capture"], config)
+    orc = euler_rollout(oracle.heading, flow, start, tgt, phase, config=config, target_radius=radius)
     t_hj = plan.value(start[:, 0], start[:, 1], phase).double()
-    t_path = extract_path(plan, flow, start, phase, dt=0.02, max_time=plan.max_trip, obstacles=(CYLINDER,))
+    t_path = extract_path(plan, flow, start, phase, dt=0.02, max_time=plan.max_trip, obstacles=(cylinder_of(config),))
     t_path = t_path["arrival"].cpu()
     t_roll, t_orc = roll.trip_time.cpu(), orc.trip_time.cpu()
 
@@ -190,19 +209,38 @@ def format_report(res: dict) -> str:
     return "\n".join(lines)
 
 
-def solve_targets(flow, targets: torch.Tensor, cache: Path | None = None, **kwargs) -> list[TimeToReach]:
-    """One solve per target (read from / written to `cache` when given, keyed by target and settings)."""
+#: the task's numbers a solve depends on besides its keyword arguments (the success radius is its target radius)
+_SOLVE_FIELDS = ("swim_speed", "area", "cylinder_radius", "dt", "max_steps", "start_center", "start_radius")
+
+
+def solve_key(config: NavigationConfig, **kwargs) -> str:
+    """The cache-file key of a solve's settings: its keyword arguments and the task's numbers it depends on.
+
+    The target radius is always in it (the config's success radius unless given); the other task numbers add a
+    short hash only where they differ from the letter's, so the letter and published tasks keep plain keys.
+    """
+    items = {"target_radius": config.success_radius, **kwargs}
+    key = "_".join(f"{k}{v}" for k, v in sorted(items.items()) if k not in ("progress", "config"))
+    differ = {f: getattr(config, f) for f in _SOLVE_FIELDS if getattr(config, f) != getattr(DEFAULT_TASK, f)}
+    if differ:
+        key += "_task" + hashlib.sha1(repr(sorted(differ.items())).encode()).hexdigest()[:10]
+    return key
+
+
+def solve_targets(flow, targets: torch.Tensor, cache: Path | None = None, config: NavigationConfig = DEFAULT_TASK,
+                  **kwargs) -> list[TimeToReach]:
+    """One solve per target of the task `config` (read from / written to `cache` when given, keyed by target and
+    settings: `solve_key`); keyword arguments go to `solve_wake_target`."""
     plans = []
     for tx, ty in targets.tolist():
         f = None
         if cache is not None:
             cache.mkdir(parents=True, exist_ok=True)
-            key = "_".join(f"{k}{v}" for k, v in sorted(kwargs.items()) if k != "progress")
-            f = cache / f"ttr_{tx:.6f}_{ty:.6f}_{key}.pt"
+            f = cache / f"ttr_{tx:.6f}_{ty:.6f}_{solve_key(config, **kwargs)}.pt"
             if f.exists():
                 plans.append(TimeToReach.load(f, device=flow.device))
                 continue
-        p = solve_wake_target(flow, (tx, ty), **kwargs)
+        p = solve_wake_target(flow, (tx, ty), config=config, **kwargs)
         if f is not None:
             p.save(f)
         plans.append(p)
@@ -232,18 +270,18 @@ def main(argv: list[str] | None = None) -> int:
     from envs.navigation import task_preset
 
     task = task_preset(args.task)
-    flow = FlowField.load(args.dataset, channels=("u", "v"))
-    eps = sample_episodes(args.targets, args.episodes, flow.period, args.seed)
+    flow = FlowField.load(args.dataset, channels=("u", "v"), area=task.area)
+    eps = sample_episodes(args.targets, args.episodes, flow.period, args.seed, config=task)
     t0 = time.perf_counter()
-    plans = solve_targets(flow, eps["targets"], args.cache, spacing=args.spacing, order=args.order,
-                          compile=not args.no_compile, target_radius=task.success_radius)
+    plans = solve_targets(flow, eps["targets"], args.cache, config=task, spacing=args.spacing, order=args.order,
+                          compile=not args.no_compile)
     print(f"task {args.task}: end constraint within {task.success_radius:.4g} D of the target")
     print(f"solved {len(plans)} targets in {time.perf_counter() - t0:.1f} s "
           f"(steps per solve: {[p.info.get('steps') for p in plans]})")
-    res = evaluate_oracle(flow, plans, eps, paths=not args.no_paths)
+    res = evaluate_oracle(flow, plans, eps, paths=not args.no_paths, config=task)
     print(format_report(res))
     for p in plans if args.dp else ():
-        c = discrete_crosscheck(flow, p, n_steps=args.dp, seed=args.seed)
+        c = discrete_crosscheck(flow, p, n_steps=args.dp, seed=args.seed, config=task)
         print(f"DP cross-check, target {tuple(round(v, 3) for v in p.target.center)} ({c['dp_wall_s']:.0f} s): "
               f"finite {c['finite']}")
         for k in ("dp_rollout/path", "dp_rollout/hj", "oracle/dp_rollout", "oracle/hj", "path/hj", "dp_rollout/dp"):

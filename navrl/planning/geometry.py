@@ -2,6 +2,8 @@
 
 Nodes sit on both edges of the area, so a grid built from the navigation area and the flow dataset's spacing
 coincides with the dataset's own nodes and the solver sees exactly the velocities the environment samples there.
+Nothing here knows the navigation task's numbers: `wake` builds the task's grid and disks from its
+`NavigationConfig`.
 """
 
 from __future__ import annotations
@@ -13,10 +15,6 @@ import torch
 
 Area = tuple[float, float, float, float]
 """(x_min, x_max, y_min, y_max) in D."""
-
-NAVIGATION_AREA: Area = (-2.0, 14.0, -6.0, 6.0)
-CYLINDER_RADIUS = 0.5
-TARGET_RADIUS = 1.0 / 12.0
 
 MaskFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """mask(x, y) -> bool tensor of the same shape, True where the point is blocked."""

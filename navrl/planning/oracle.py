@@ -26,6 +26,8 @@ from collections.abc import Sequence
 import torch
 from tensordict.nn import TensorDictModule
 
+from envs.navigation.config import NavigationConfig
+
 from .geometry import point_blocked
 from .interpolation import sample
 from .time_to_reach import TimeToReach
@@ -50,8 +52,8 @@ class OracleHeading(torch.nn.Module):
         velocity=None,
         *,
         mode: str = "lookahead",
-        capture_dt: float | None = 0.3,
-        dt: float = 0.3,
+        capture_dt: float | None = NavigationConfig().dt,
+        dt: float = NavigationConfig().dt,
         n_headings: int = 64,
         depth: int = 1,
         n_headings_2: int = 32,
@@ -146,6 +148,7 @@ class OracleHeading(torch.nn.Module):
 
     def _lookahead(self, x, y, u, v, time, k, naive) -> torch.Tensor:
         dt, f = self.dt, self.speed
+        # the env's Euler step (envs.navigation.dynamics.euler_step) regrouped for a fan of headings: drift once
         lx = (x + dt * u).unsqueeze(-1) + dt * f * torch.cos(self.angles)
         ly = (y + dt * v).unsqueeze(-1) + dt * f * torch.sin(self.angles)
         tn = (time + dt).unsqueeze(-1).expand(lx.shape)

@@ -1,10 +1,12 @@
 """Batched swimmer rollouts for the planners: the environment's Euler dynamics, and continuous-time paths.
 
-`euler_rollout` reproduces the navigation task's rules exactly (X_{n+1} = X_n + Δt (F [cos θ_n, sin θ_n] +
-U(X_n, t_n)), success when ‖X − target‖ < 1/12, failure when leaving the area or entering the cylinder, a step
-limit) so that a planner's policy can be scored on the very dynamics RL faces before the environment itself is
-wired in. `extract_path` integrates the continuous dynamics under the optimal feedback heading with small Heun
-steps: the paths to draw, and an independent check of the solver (an achieved trip time can only be ≥ the optimum).
+`euler_rollout` steps swimmers with the environment's own functions (`envs.navigation.dynamics`: X_{n+1} = X_n +
+Δt (F [cos θ_n, sin θ_n] + U(X_n, t_n)), success when ‖X − target‖ < 1/12 for the letter's task, failure when
+leaving the area or entering the cylinder, a step limit) and the task's numbers from its `NavigationConfig`, so
+that a planner's policy is scored on the very dynamics RL faces — for any velocity callable, not only a
+`FlowField`, and in float64 if wanted, which is why it does not drive a `SwimmerBatch` itself. `extract_path`
+integrates the continuous dynamics under the optimal feedback heading with small Heun steps: the paths to draw,
+and an independent check of the solver (an achieved trip time can only be ≥ the optimum).
 """
 
 from __future__ import annotations
@@ -14,18 +16,25 @@ from dataclasses import dataclass
 
 import torch
 
-from .geometry import CYLINDER_RADIUS, NAVIGATION_AREA, TARGET_RADIUS, Area, Disk, Obstacle, point_blocked
+from envs.navigation.config import NavigationConfig
+from envs.navigation.dynamics import COLLISION, EXIT, NONE, SUCCESS, euler_step, flow_time, judge_step
+
+from .geometry import Area, Obstacle, point_blocked
 from .velocity import as_velocity
+from .wake import DEFAULT_TASK
 
 PolicyFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 """policy(position (B, 2), target (B, 2), time (B,)) -> heading θ (B,)."""
 
-RUNNING, SUCCESS, LEFT_AREA, HIT_OBSTACLE = 0, 1, 2, 3
+#: the one set of outcome codes (`envs.navigation.dynamics.Outcome`) under the planner's names
+RUNNING, LEFT_AREA, HIT_OBSTACLE = NONE, EXIT, COLLISION
+__all__ = ["HIT_OBSTACLE", "LEFT_AREA", "RUNNING", "SUCCESS", "RolloutResult", "euler_rollout", "extract_path"]
 
 
 @dataclass
 class RolloutResult:
-    """Outcome per swimmer: status (RUNNING means truncated at the step limit), steps taken, trip time."""
+    """Outcome per swimmer: status (an `Outcome` code: RUNNING means truncated at the step limit, which the env
+    reports as TIMEOUT; SUCCESS, LEFT_AREA = EXIT, HIT_OBSTACLE = COLLISION), steps taken, trip time."""
 
     status: torch.Tensor
     steps: torch.Tensor
@@ -49,8 +58,15 @@ def _check_batch(start: torch.Tensor, target: torch.Tensor, t0: torch.Tensor) ->
         raise ValueError(f"start must be (B, 2), got {tuple(start.shape)}")
     b = start.shape[0]
     target = torch.as_tensor(target, dtype=start.dtype, device=start.device).expand(b, 2)
-    t0 = torch.as_tensor(t0, dtype=torch.float64, device=start.device).expand(b)
+    t_dtype = start.dtype if start.is_floating_point() else torch.float64
+    t0 = torch.as_tensor(t0, dtype=t_dtype, device=start.device).expand(b)
     return start, target, t0
+
+
+def _status(success: torch.Tensor, collision: torch.Tensor, exited: torch.Tensor) -> torch.Tensor:
+    """The int8 status code of each swimmer from `judge_step`'s flags (which exclude one another)."""
+    code = torch.where(exited, LEFT_AREA, RUNNING)
+    return torch.where(success, SUCCESS, torch.where(collision, HIT_OBSTACLE, code)).to(torch.int8)
 
 
 def euler_rollout(
@@ -60,25 +76,37 @@ def euler_rollout(
     target: torch.Tensor,
     t0: torch.Tensor | float,
     *,
-    dt: float = 0.3,
-    speed: float = 0.8,
-    max_steps: int = 400,
-    area: Area = NAVIGATION_AREA,
-    obstacles: Sequence[Obstacle] = (Disk(0.0, 0.0, CYLINDER_RADIUS),),
-    target_radius: float = TARGET_RADIUS,
+    config: NavigationConfig = DEFAULT_TASK,
+    dt: float | None = None,
+    speed: float | None = None,
+    max_steps: int | None = None,
+    area: Area | None = None,
+    obstacles: Sequence[Obstacle] | None = None,
+    target_radius: float | None = None,
     record: bool = False,
 ) -> RolloutResult:
     """Roll B swimmers through the task's forward-Euler dynamics under `policy`, all in lockstep.
 
+    The step, its judgement and the flow time are the env's own functions (`euler_step`, `judge_step`,
+    `flow_time`) with the numbers of the task `config` (default: the letter's), its arrival rule included; `dt`,
+    `speed`, `max_steps`, `area` and `target_radius` (the success radius) override them, for test problems outside
+    the task. `obstacles` None is the task's cylinder, judged as the env judges it (‖X‖ < r); a sequence of
+    obstacles replaces it (``()``: none). Everything runs in `start`'s dtype: float32 with a `FlowField` reproduces
+    `SwimmerBatch` bit for bit (tests/test_planner_env_agreement.py); float64 is the precise path.
+
     Swimmers stop at their terminal step; the rest continue until all have stopped or `max_steps` is reached.
     """
+    dt = config.dt if dt is None else dt
+    speed = config.swim_speed if speed is None else speed
+    max_steps = config.max_steps if max_steps is None else max_steps
+    area = config.area if area is None else area
+    target_radius = config.success_radius if target_radius is None else target_radius
     if dt <= 0 or max_steps < 1:
         raise ValueError("need dt > 0 and max_steps ≥ 1")
     fn, _ = as_velocity(velocity)
     x, target, t0 = _check_batch(start, target, t0)
     x = x.clone()
     b = x.shape[0]
-    x0, x1, y0, y1 = area
     status = torch.full((b,), RUNNING, dtype=torch.int8, device=x.device)
     steps = torch.zeros(b, dtype=torch.long, device=x.device)
     traj = [x.clone()] if record else None
@@ -86,17 +114,19 @@ def euler_rollout(
         active = status == RUNNING
         if not bool(active.any()):
             break
-        t = t0 + n * dt
+        t = flow_time(t0, torch.full_like(steps, n), dt)  # the running swimmers have taken n steps
         theta = policy(x, target, t).to(x.dtype)
         u, v = fn(x[:, 0], x[:, 1], t)
-        step = torch.stack([speed * torch.cos(theta) + u, speed * torch.sin(theta) + v], dim=-1)
-        x = torch.where(active.unsqueeze(-1), x + dt * step.to(x.dtype), x)
+        moved = euler_step(x, theta, u.to(x.dtype), v.to(x.dtype), dt, speed)
+        new = torch.where(active.unsqueeze(-1), moved, x)
         steps = steps + active.long()
-        hit = torch.linalg.vector_norm(x - target, dim=-1) < target_radius
-        out = (x[:, 0] < x0) | (x[:, 0] > x1) | (x[:, 1] < y0) | (x[:, 1] > y1)
-        blk = point_blocked(x[:, 0], x[:, 1], obstacles)
-        new = torch.where(hit, SUCCESS, torch.where(out, LEFT_AREA, torch.where(blk, HIT_OBSTACLE, RUNNING)))
-        status = torch.where(active, new.to(torch.int8), status)
+        success, collision, exited, _ = judge_step(
+            x, new, target, success_radius=target_radius, area=area, arrival=config.arrival,
+            cylinder_radius=config.cylinder_radius if obstacles is None else None,
+            blocked=None if obstacles is None else point_blocked(new[:, 0], new[:, 1], obstacles),
+        )
+        status = torch.where(active, _status(success, collision, exited), status)
+        x = new
         if record:
             traj.append(x.clone())
     return RolloutResult(status, steps, dt, torch.stack(traj) if record else None)
@@ -148,7 +178,6 @@ def extract_path(
     status[dist < radius] = SUCCESS
     arrival[dist < radius] = 0.0
     path = [x.clone()]
-    x0, x1, y0, y1 = area
     for n in range(n_steps):
         active = status == RUNNING
         if not bool(active.any()):
@@ -157,14 +186,12 @@ def extract_path(
         k1 = rhs(x, t)
         k2 = rhs(x + dt * k1, t + dt)
         xn = torch.where(active.unsqueeze(-1), x + 0.5 * dt * (k1 + k2), x)
-        dn = torch.linalg.vector_norm(xn - target, dim=-1)
-        hit = active & (dn < radius)
+        success, collision, exited, dn = judge_step(
+            x, xn, target, success_radius=radius, area=area, blocked=point_blocked(xn[:, 0], xn[:, 1], obstacles)
+        )
         frac = ((dist - radius) / (dist - dn).clamp_min(1e-12)).clamp(0.0, 1.0)
-        arrival = torch.where(hit, (n + frac) * dt + extra, arrival)
-        out = (xn[:, 0] < x0) | (xn[:, 0] > x1) | (xn[:, 1] < y0) | (xn[:, 1] > y1)
-        blk = point_blocked(xn[:, 0], xn[:, 1], obstacles)
-        new = torch.where(hit, SUCCESS, torch.where(out, LEFT_AREA, torch.where(blk, HIT_OBSTACLE, RUNNING)))
-        status = torch.where(active, new.to(torch.int8), status)
+        arrival = torch.where(active & success, (n + frac) * dt + extra, arrival)
+        status = torch.where(active, _status(success, collision, exited), status)
         x, dist = xn, dn
         path.append(x.clone())
     times = torch.arange(len(path), dtype=torch.float64, device=dev) * dt

@@ -27,7 +27,7 @@ from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.refer import annealed
 from navrl.vracer.replay import ReFERReplayBuffer
 
-__all__ = ["VRACERTrainer", "evaluate_policy", "gradient_steps_owed", "step_diagnostics"]
+__all__ = ["VRACERTrainer", "evaluate_policy", "gradient_steps_owed", "observe_batch", "step_diagnostics"]
 
 #: the loss's outputs logged as ``loss/<key>`` and ``refer/<key>``
 LOSS_KEYS = ("loss_policy", "loss_value", "loss_kl")
@@ -42,6 +42,15 @@ def gradient_steps_owed(
     if len(buffer) < warmup_frames and not buffer.training_started:
         return 0
     return max(int((frames - warmup_frames) / frames_per_gradient_step) - steps_done, 0)
+
+
+def observe_batch(buffer: ReFERReplayBuffer, data: TensorDictBase, frames: int, steps_done: int, warmup_frames: int,
+                  frames_per_gradient_step: float) -> tuple[int, int]:
+    """Store a collected batch; returns the transitions observed so far and the gradient steps owed now (see
+    :func:`gradient_steps_owed`).  What :meth:`VRACERTrainer.observe` does, for one run of a stack too."""
+    buffer.extend(data)
+    frames += data.numel()
+    return frames, gradient_steps_owed(buffer, frames, steps_done, warmup_frames, frames_per_gradient_step)
 
 
 def step_diagnostics(out: Mapping, buffer: ReFERReplayBuffer, lr: float, run: int | None = None) -> dict[str, float]:
@@ -94,10 +103,9 @@ class VRACERTrainer:
     # -- the two calls of the loop --------------------------------------------------------------------------
     def observe(self, data: TensorDictBase) -> int:
         """Store a collected batch; return how many gradient steps are owed now (0 while warming up)."""
-        self.buffer.extend(data)
-        self.frames += data.numel()
-        return gradient_steps_owed(self.buffer, self.frames, self.steps_done, self.warmup_frames,
-                                   self.frames_per_gradient_step)
+        self.frames, owed = observe_batch(self.buffer, data, self.frames, self.steps_done, self.warmup_frames,
+                                          self.frames_per_gradient_step)
+        return owed
 
     def step(self) -> TensorDictBase:
         """One gradient step; returns the loss TensorDict (losses and diagnostics)."""

@@ -21,7 +21,7 @@ import torch
 from ..field import FlowField
 from .solver import strouhal_reference
 
-# acceptance ranges at Re = 400 (see README, "The flow dataset")
+# acceptance ranges at Re = 400 (see docs/flow.md)
 CHECKS = {
     "strouhal": ("St", lambda a: 0.97 * strouhal_reference(a["re"]), lambda a: 1.03 * strouhal_reference(a["re"])),
     "cd_mean": ("mean C_d", lambda a: 1.3, lambda a: 1.7),

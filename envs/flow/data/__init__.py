@@ -1,1 +1,1 @@
-"""Flow datasets shipped with navrl (see README, "The flow dataset")."""
+"""Flow datasets shipped with navrl (see docs/flow.md)."""
