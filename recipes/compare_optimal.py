@@ -74,7 +74,7 @@ def plot_pairs(flow, config, picks, eps, plans, rl, oracle, topt, path_dt: float
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoint", help="exported policy file or training checkpoint")
-    ap.add_argument("--episodes", type=int, default=500, help="episodes in all (≥ 500 for the README numbers)")
+    ap.add_argument("--episodes", type=int, default=500, help="episodes in all (≥ 500 for docs/planner.md)")
     ap.add_argument("--targets", type=int, default=10, help="targets drawn from the target disk, one solve each")
     ap.add_argument("--seed", type=int, default=COMPARE_SEED, help="episode seed")
     ap.add_argument("--spacing", type=float, default=1 / 16, help="planner grid spacing in D")

@@ -94,7 +94,7 @@ def write_dataset(
     extra: dict[str, np.ndarray] | None = None,
     dtype: type = np.float16,
 ) -> Path:
-    """Write flow snapshots in navrl's HDF5 layout (see README, "The flow dataset"), atomically.
+    """Write flow snapshots in navrl's HDF5 layout (see docs/flow.md), atomically.
 
     `fields` maps names (u, v, omega, p) to (n_t, ny, nx) arrays; they are stored as `dtype` with gzip and shuffle,
     one chunk per snapshot. `attrs` must hold the REQUIRED_ATTRS other than the grid ones given here.

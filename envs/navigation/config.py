@@ -1,4 +1,4 @@
-"""Every number of the navigation task (see README, "The navigation task"), with the letter's values as defaults.
+"""Every number of the navigation task (see docs/environment.md), with the letter's values as defaults.
 
 Two named presets (`TASKS`): ``"letter"`` is `NavigationConfig()` exactly as the arXiv letter states it (success
 within D/12); ``"published"`` is the peer-reviewed version of the same study (Nature Communications 12, 7143, 2021),
