@@ -24,11 +24,11 @@ from pathlib import Path
 import torch
 
 from envs.navigation import TASKS, task_record
-from envs.navigation.render import draw_flow, pyplot
 from navrl.experiment.checkpoint import CheckpointError
 from navrl.experiment.evaluation import evaluate
 from navrl.experiment.export import env_for, load_policy
-from navrl.planning import cylinder_of, extract_path, oracle_policy, sample_episodes
+from navrl.experiment.figures import fig_rl_vs_optimal
+from navrl.planning import oracle_policy, sample_episodes
 from navrl.planning.evaluate import solve_targets, t_opt
 
 COMPARE_SEED = 5_150_000
@@ -40,35 +40,6 @@ def quantiles(x: torch.Tensor) -> dict[str, float]:
     q = torch.quantile(x.double(), torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64))
     return {"n": int(x.numel()), "p10": float(q[0]), "median": float(q[1]), "p90": float(q[2]),
             "mean": float(x.double().mean())}
-
-
-def plot_pairs(flow, config, picks, eps, plans, rl, oracle, topt, path_dt: float = 0.02):
-    """RL (black) and optimal (red: continuous path, dashed: oracle through the env) for the picked episodes."""
-    plt = pyplot()
-    fig, axes = plt.subplots(1, len(picks), figsize=(5.2 * len(picks), 4.6))
-    for ax, (label, i) in zip(axes, picks, strict=True):
-        k = int(eps["plan"][i])
-        t0 = float(eps["phase"][i])
-        draw_flow(ax, flow, t0, config, alpha=0.55)
-        path = extract_path(plans[k], flow, eps["start"][i : i + 1], eps["phase"][i : i + 1], dt=path_dt,
-                            max_time=plans[k].max_trip, obstacles=(cylinder_of(config),))
-        p = path["path"][:, 0].cpu()
-        p = p[: int(torch.isfinite(p).all(-1).sum())]
-        ax.plot(p[:, 0], p[:, 1], "-", color="#d7191c", lw=1.8,
-                label=f"optimal, T_opt = {float(topt[i]):.1f} (path {float(path['arrival'][0]):.1f})")
-        o = oracle.trajectories[:, i]
-        o = o[torch.isfinite(o).all(-1)]
-        ax.plot(o[:, 0], o[:, 1], "--", color="#d7191c", lw=1.0,
-                label=f"oracle (Euler), {float(oracle.trip_time[i]):.1f}")
-        r = rl.trajectories[:, i]
-        r = r[torch.isfinite(r).all(-1)]
-        ax.plot(r[:, 0], r[:, 1], "-", color="k", lw=1.5, label=f"RL, T_f = {float(rl.trip_time[i]):.1f}")
-        ax.plot(*eps["start"][i].tolist(), "o", color="k", ms=5)
-        ax.plot(*eps["target"][i].tolist(), "*", color="#1a9641", ms=11, mec="k")
-        ax.set_title(f"{label} trip")
-        ax.legend(loc="lower right", fontsize=7)
-    fig.tight_layout()
-    return fig
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -138,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         order = idx[torch.argsort(topt[idx])]
         picks = [(lab, int(order[int(q * (len(order) - 1))])) for lab, q in (("short", 0.1), ("medium", 0.5),
                                                                                ("long", 0.9))]
-        fig = plot_pairs(flow, env.config, picks, eps, plans, rl, oracle, topt)
+        fig = fig_rl_vs_optimal(flow, env.config, picks, eps, plans, rl, oracle, topt)
         fig.savefig(args.out / "rl_vs_optimal.png", dpi=110)
         print(f"figure: {args.out / 'rl_vs_optimal.png'}")
     print(f"summary: {args.out / 'compare_optimal.json'}")

@@ -19,34 +19,10 @@ from pathlib import Path
 
 import torch
 
-from envs.navigation.render import pyplot
 from navrl.experiment.config import EVAL_SEED
+from navrl.experiment.figures import fig_naive_sensitivity
+from navrl.experiment.published_results import LETTER, PUBLISHED
 from navrl.experiment.sensitivity import naive_sensitivity, sensitivity_variants
-
-#: the published naive success (percent, mean ± std) and the letter's
-PUBLISHED, LETTER = (1.3, 0.4), 1.2
-
-
-def plot(rows: list[dict]):
-    """One horizontal bar per row, grouped by factor, with the letter's and the published value marked."""
-    plt = pyplot()
-    fig, ax = plt.subplots(figsize=(8.4, 0.34 * len(rows) + 1.4))
-    factors = list(dict.fromkeys(r["factor"] for r in rows))
-    colors = dict(zip(factors, ("#4a90c2", "#66a61e", "#e6ab02", "#7570b3"), strict=False))
-    ys = range(len(rows))[::-1]
-    for y, r in zip(ys, rows, strict=True):
-        ax.barh(y, 100 * r["success_rate"], color=colors[r["factor"]])
-        ax.annotate(f"{100 * r['success_rate']:.2f} %", (100 * r["success_rate"], y), xytext=(3, 0),
-                    textcoords="offset points", va="center", fontsize=7)
-    ax.axvspan(PUBLISHED[0] - PUBLISHED[1], PUBLISHED[0] + PUBLISHED[1], color="#d95f02", alpha=0.18,
-               label=f"published {PUBLISHED[0]} ± {PUBLISHED[1]} %")
-    ax.axvline(LETTER, color="k", ls="--", lw=0.8, label=f"letter {LETTER} %")
-    ax.set_yticks(list(ys), [f"{r['factor']}: {r['label'].split(':')[0]}" for r in rows], fontsize=7)  # bounds: CSV
-    ax.set_xlabel("naive success (%)")
-    ax.set_title(f"naive heading, {rows[0]['episodes']:,} episodes per row (same episodes in every row)", fontsize=9)
-    ax.legend(loc="lower right", fontsize=7)
-    fig.tight_layout()
-    return fig
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -76,13 +52,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
             o = r["outcomes"]
             w.writerow([r["factor"], r["label"], f"{100 * r['success_rate']:.3f}", r["successes"], r["episodes"],
                         f"{100 * o['exit']:.2f}", f"{100 * o['collision']:.2f}", f"{100 * o['timeout']:.2f}"])
-    fig = plot(rows)
+    fig = fig_naive_sensitivity(rows)
     fig.savefig(args.out / "naive_sensitivity.png", dpi=110)
     print(f"\n{'factor':18s} {'variant':58s} {'success':>9s} {'timeout':>8s}")
     for r in rows:
         timeout = 100 * r["outcomes"]["timeout"]
         print(f"{r['factor']:18s} {r['label']:58s} {100 * r['success_rate']:8.2f}% {timeout:7.2f}%")
-    print(f"published {PUBLISHED[0]} ± {PUBLISHED[1]} %, letter {LETTER} %; {wall:.0f} s; wrote {args.out}/")
+    (mean, std), letter = PUBLISHED["naive"], LETTER["naive"][0]
+    print(f"published {mean} ± {std} %, letter {letter} %; {wall:.0f} s; wrote {args.out}/")
     return rows
 
 

@@ -4,7 +4,9 @@
 * runs compared from their TensorBoard files (`recipes/plot_runs.py`): learning curves;
 * the reproduction study's six, the ``fig_*`` functions (`recipes/reproduce.py`): (a) training curves, (b) success
   rates beside the letter's and the published ones, (c) example trajectories, (d) heading fields, (e) a path in the
-  wake's moving frame, (f) periodic-evaluation curves.
+  wake's moving frame, (f) periodic-evaluation curves;
+* RL against the time-optimal paths (`recipes/compare_optimal.py`) and the naive swimmer's task sensitivity
+  (`recipes/naive_sensitivity.py`).
 
 Each function returns its matplotlib figure (drawn on ``pyplot()``'s headless backend); the caller saves or logs it.
 """
@@ -23,6 +25,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from envs.flow import FlowField
 from envs.navigation import CylinderNavigationEnv, NavigationConfig
 from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, draw_flow, plot_trajectories, pyplot
+from navrl.planning import cylinder_of, extract_path
 
 from .evaluation import EvaluationResult
 from .monitor import EpisodeRecord
@@ -274,5 +277,60 @@ def fig_wake_frame(path: dict[str, np.ndarray], flow: FlowField, task: Navigatio
                width=0.003, color="k")
     ax1.set_title(f"(B) its wake segment in the frame moving at U_c = {speed:.2f} U∞\n(flow at t = {t_ref:.1f}; "
                   "streamlines of u − U_c, v)", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def fig_rl_vs_optimal(flow: FlowField, config: NavigationConfig, picks, eps, plans, rl, oracle, topt,
+                      path_dt: float = 0.02):
+    """RL (black) and optimal (red: continuous path, dashed: oracle through the env) for the picked episodes
+    (`recipes/compare_optimal.py`)."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(picks), figsize=(5.2 * len(picks), 4.6))
+    for ax, (label, i) in zip(axes, picks, strict=True):
+        k = int(eps["plan"][i])
+        t0 = float(eps["phase"][i])
+        draw_flow(ax, flow, t0, config, alpha=0.55)
+        path = extract_path(plans[k], flow, eps["start"][i : i + 1], eps["phase"][i : i + 1], dt=path_dt,
+                            max_time=plans[k].max_trip, obstacles=(cylinder_of(config),))
+        p = path["path"][:, 0].cpu()
+        p = p[: int(torch.isfinite(p).all(-1).sum())]
+        ax.plot(p[:, 0], p[:, 1], "-", color="#d7191c", lw=1.8,
+                label=f"optimal, T_opt = {float(topt[i]):.1f} (path {float(path['arrival'][0]):.1f})")
+        o = oracle.trajectories[:, i]
+        o = o[torch.isfinite(o).all(-1)]
+        ax.plot(o[:, 0], o[:, 1], "--", color="#d7191c", lw=1.0,
+                label=f"oracle (Euler), {float(oracle.trip_time[i]):.1f}")
+        r = rl.trajectories[:, i]
+        r = r[torch.isfinite(r).all(-1)]
+        ax.plot(r[:, 0], r[:, 1], "-", color="k", lw=1.5, label=f"RL, T_f = {float(rl.trip_time[i]):.1f}")
+        ax.plot(*eps["start"][i].tolist(), "o", color="k", ms=5)
+        ax.plot(*eps["target"][i].tolist(), "*", color="#1a9641", ms=11, mec="k")
+        ax.set_title(f"{label} trip")
+        ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def fig_naive_sensitivity(rows: list[dict]):
+    """The naive swimmer's success under each task variant (`recipes/naive_sensitivity.py`): one horizontal bar per
+    row, grouped by factor, with the letter's and the published value marked."""
+    published, letter = PUBLISHED["naive"], LETTER["naive"][0]
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8.4, 0.34 * len(rows) + 1.4))
+    factors = list(dict.fromkeys(r["factor"] for r in rows))
+    colors = dict(zip(factors, ("#4a90c2", "#66a61e", "#e6ab02", "#7570b3"), strict=False))
+    ys = range(len(rows))[::-1]
+    for y, r in zip(ys, rows, strict=True):
+        ax.barh(y, 100 * r["success_rate"], color=colors[r["factor"]])
+        ax.annotate(f"{100 * r['success_rate']:.2f} %", (100 * r["success_rate"], y), xytext=(3, 0),
+                    textcoords="offset points", va="center", fontsize=7)
+    ax.axvspan(published[0] - published[1], published[0] + published[1], color="#d95f02", alpha=0.18,
+               label=f"published {published[0]} ± {published[1]} %")
+    ax.axvline(letter, color="k", ls="--", lw=0.8, label=f"letter {letter} %")
+    ax.set_yticks(list(ys), [f"{r['factor']}: {r['label'].split(':')[0]}" for r in rows], fontsize=7)  # bounds: CSV
+    ax.set_xlabel("naive success (%)")
+    ax.set_title(f"naive heading, {rows[0]['episodes']:,} episodes per row (same episodes in every row)", fontsize=9)
+    ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
     return fig
