@@ -10,10 +10,12 @@ The whole story (env, policy, collector, ReF-ER memory, V-RACER loss, optimiser,
 `navrl.experiment.single_run.train`; this file only says which swimmer. Every hyper-parameter is a flag (see --help).
 """
 
-from navrl.experiment.config import SwimmerConfig, parse_args
-from navrl.experiment.single_run import train
+import sys
+
+from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.single_run import main
 
 CONFIG = SwimmerConfig(sensors="vorticity")
 
 if __name__ == "__main__":
-    train(parse_args(CONFIG, description=__doc__))
+    sys.exit(main(CONFIG, description=__doc__))

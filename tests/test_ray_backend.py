@@ -84,8 +84,8 @@ def test_missing_ray_says_how_to_install_it(tmp_path):
 
 
 def test_backend_flags():
-    cfg = parse_args(SwimmerConfig(), ["--backend", "ray", "--ray-address", "auto", "--ray-max-restarts", "0"])
-    assert (cfg.backend, cfg.ray_address, cfg.ray_max_restarts) == ("ray", "auto", 0)
+    cfg = parse_args(SwimmerConfig(), ["--backend", "ray", "--ray-address", "auto", "--max-restarts", "0"])
+    assert (cfg.backend, cfg.ray_address, cfg.max_restarts) == ("ray", "auto", 0)
     assert (SwimmerConfig().backend, SwimmerConfig().ray_address) == ("local", "")
     with pytest.raises(SystemExit):
         parse_args(SwimmerConfig(), ["--backend", "mpi"])
@@ -125,7 +125,7 @@ def test_killed_worker_is_restarted_and_training_goes_on(tmp_path, caplog):
     ray = pytest.importorskip("ray")
     had_ray = ray.is_initialized()
     cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), name="restart", episodes=200, backend="ray",
-                        ray_max_restarts=3, **TINY)
+                        max_restarts=3, **TINY)
     kill = {}
     thread = _kill_after_checkpoint(tmp_path / "restart" / "checkpoint.pt", "navrl/restart/g0/w0", 40, kill)
     with caplog.at_level("WARNING", logger="navrl.backends.ray_collectors"):
@@ -200,10 +200,10 @@ def test_two_workers_fill_the_buffer_and_receive_weights(local_ray):
 
 @pytest.mark.ray
 def test_killed_worker_without_restarts_stops_with_checkpoint_intact(tmp_path, local_ray):
-    """ray_max_restarts=0 (synchronous collection): a killed worker stops the run with an error naming it; the last
+    """max_restarts=0 (synchronous collection): a killed worker stops the run with an error naming it; the last
     checkpoint is intact and the run resumes from it (here on the local backend)."""
     cfg = SwimmerConfig(sensors="flow_blind", out_dir=str(tmp_path), name="fatal", episodes=400, backend="ray",
-                        ray_max_restarts=0, sync_collector=True, **TINY)
+                        max_restarts=0, sync_collector=True, **TINY)
     ckpt = tmp_path / "fatal" / "checkpoint.pt"
     kill = {}
     thread = _kill_after_checkpoint(ckpt, "navrl/fatal/g0/w1", 40, kill)

@@ -23,6 +23,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 
+from .local_collectors import CollectorWorkerError
 from .ray_runtime import RayRuntime
 
 __all__ = ["CPUS_PER_WORKER", "CollectorWorkerError", "RayCollectorGroup", "RayWorkerCollector", "WorkerTag"]
@@ -32,10 +33,6 @@ log = logging.getLogger(__name__)
 CPUS_PER_WORKER = 1  # one env batch and one policy copy per collector actor: single-threaded work
 RESTART_SEED_STRIDE = 104_729  # env seeds of restarted workers: far from every other worker's seed
 ENDLESS = 2**62  # RayCollector (TorchRL 0.15) treats total_frames=-1 as "zero frames", not as endless
-
-
-class CollectorWorkerError(RuntimeError):
-    """A Ray collector worker died or raised, and the run cannot go on (no restart left, or restarting is futile)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,16 +21,21 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | Path, payload: dict, kind: str) -> Path:
-    """Write `payload` under a header, atomically: a temp file in the same folder, fsync, then rename."""
+    """Write `payload` under a header, atomically: a temp file in the same folder, fsync, then rename (a failed
+    write removes its temp file and leaves the previous file at `path` as it was)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     obj = {"format": FORMAT, "version": VERSION, "kind": kind, **payload}
-    with open(tmp, "wb") as fh:
-        torch.save(obj, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # disk full, permissions, interrupted: the previous file at `path` is untouched
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

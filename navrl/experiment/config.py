@@ -44,8 +44,9 @@ class SwimmerConfig:
                                                     "choices": ("local", "ray")})
     ray_address: str = field(default="", metadata={"help": "Ray cluster to join (auto, <head-ip>:6379); empty: a "
                                                            "local Ray instance starts and stops with the run"})
-    ray_max_restarts: int = field(default=3, metadata={"help": "times the Ray collectors are rebuilt after a worker "
-                                                               "dies; 0 stops the run at the first death"})
+    max_restarts: int = field(default=3, metadata={"help": "times the collectors (local processes or Ray workers) are "
+                                                           "rebuilt after a worker dies; 0 stops the run at the first "
+                                                           "death"})
     # V-RACER / ReF-ER (algorithm.md)
     batch_size: int = field(default=256, metadata={"help": "B, minibatch of distinct replayed steps"})
     frames_per_gradient_step: float = field(default=2.0, metadata={"help": "F, observed transitions per step "
@@ -64,6 +65,9 @@ class SwimmerConfig:
     hidden: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer widths"})
     activation: str = field(default="softsign", metadata={"help": "softsign (paper era) or tanh"})
     init_std: float = field(default=math.sqrt(0.2), metadata={"help": "initial policy std"})
+    on_nonfinite: str = field(default="stop", metadata={
+        "help": "a non-finite loss or gradient: stop the run (keeping the last good checkpoint), or skip that "
+                "minibatch's step and count it (single runs only)", "choices": ("stop", "skip")})
     compile: bool = field(default=True, metadata={"help": "torch.compile the loss and memory kernels (faster steps)"})
     # evaluation, logging, checkpoints
     eval_every: int = field(default=2000, metadata={"help": "episodes between deterministic evaluations"})

@@ -6,6 +6,7 @@ One place for the construction, so a single run (`navrl.experiment.single_run`),
 
 from __future__ import annotations
 
+import os
 from functools import partial
 
 import torch
@@ -60,7 +61,7 @@ def make_learner(cfg: SwimmerConfig, task: NavigationConfig) -> tuple[ActorCriti
     loss = VRACERLoss(ac.module, kl_direction=cfg.kl_direction, compile=cfg.compile)
     optimizer = torch.optim.Adam(ac.net.parameters(), lr=cfg.lr, fused=True)
     trainer = VRACERTrainer(buffer, loss, optimizer, frames_per_gradient_step=cfg.frames_per_gradient_step,
-                            warmup_frames=cfg.warmup_frames, lr_anneal=cfg.anneal)
+                            warmup_frames=cfg.warmup_frames, lr_anneal=cfg.anneal, on_nonfinite=cfg.on_nonfinite)
     return ac, trainer
 
 
@@ -83,10 +84,14 @@ def check_backend(cfg: SwimmerConfig) -> None:
 
 
 def make_collector(cfg: SwimmerConfig, policy, seed: int):
-    """In-process `Collector` for workers = 0, else a multi-process collector with atomic weight sync; with
-    `backend="ray"`, TorchRL's Ray collector workers (see `navrl.backends.ray_collectors.RayCollectorGroup`)."""
+    """In-process `Collector` for workers = 0; else the local multi-process collector with atomic weight sync,
+    restarted when a worker dies (`navrl.backends.local_collectors.LocalCollectorGroup`); with `backend="ray"`,
+    TorchRL's Ray collector workers (`navrl.backends.ray_collectors.RayCollectorGroup`).  Both restart up to
+    `cfg.max_restarts` times."""
     from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
     from torchrl.weight_update import SharedMemWeightSyncScheme
+
+    from navrl.backends.local_collectors import RESTART_SEED_STRIDE, LocalCollectorGroup, worker_env
 
     if cfg.backend == "ray":
         from navrl.backends.ray_collectors import RayCollectorGroup
@@ -94,14 +99,20 @@ def make_collector(cfg: SwimmerConfig, policy, seed: int):
         return RayCollectorGroup(partial(make_env, cfg.sensors, cfg.envs_per_worker, task=cfg.task), policy,
                                  num_workers=cfg.workers, frames_per_batch=cfg.frames_per_batch, seed=seed,
                                  sync=cfg.sync_collector, address=cfg.ray_address or None,
-                                 max_restarts=cfg.ray_max_restarts, name=f"navrl/{cfg.run_name}")
+                                 max_restarts=cfg.max_restarts, name=f"navrl/{cfg.run_name}")
     kwargs = dict(frames_per_batch=cfg.frames_per_batch, total_frames=-1, auto_register_policy_transforms=False)
     if cfg.workers == 0:
         return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed, task=cfg.task), policy, **kwargs)
-    env_fns = [partial(make_env, cfg.sensors, cfg.envs_per_worker, seed + 1000 * (w + 1), task=cfg.task)
-               for w in range(cfg.workers)]
     cls = MultiSyncCollector if cfg.sync_collector else MultiAsyncCollector
-    return cls(env_fns, policy, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **kwargs)
+    trainer_pid = os.getpid()
+
+    def build(generation: int):
+        base = seed + RESTART_SEED_STRIDE * generation
+        env_fns = [partial(worker_env, make_env, trainer_pid, cfg.sensors, cfg.envs_per_worker, base + 1000 * (w + 1),
+                           task=cfg.task) for w in range(cfg.workers)]
+        return cls(env_fns, policy, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **kwargs)
+
+    return LocalCollectorGroup(build, max_restarts=cfg.max_restarts, name=cfg.run_name)
 
 
 def finished_episodes(data: TensorDictBase) -> dict[str, torch.Tensor]:

@@ -4,11 +4,19 @@ A run owns its directory (``<out_dir>/<name>``: ``config.json``, ``checkpoint.pt
 ``summary.json``, figures), its TensorBoard writer, the record of every finished training episode, and the
 schedule of its periodic evaluations and checkpoints.  What trains it (one learner or a stacked one) hands it the
 network, the learner's state and the RNG state to save, and the numbers for its summary.
+
+Faults a run expects end in :class:`RunStopped`, whose message names the last good checkpoint and how to go on:
+a second process on a directory in use (:class:`RunDirectoryInUse`: an OS lock on ``<run>/.lock``, released by
+the kernel when its holder dies, so a killed run never leaves it stuck), a checkpoint that cannot be written
+(:class:`CheckpointWriteError`: the previous one stays intact, the write is atomic), non-finite weights (never
+saved), a collector out of restarts, a non-finite step.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import time
 from collections.abc import Mapping
 from dataclasses import asdict
@@ -17,6 +25,7 @@ from pathlib import Path
 from tensordict import TensorDictBase
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_record
+from navrl.backends.local_collectors import CLOSE_IN_WORKERS
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import EVAL_SEED, SwimmerConfig
@@ -26,10 +35,24 @@ from .factories import finished_episodes
 from .figures import plot_evaluation, plot_heading_field, plot_training_curve
 from .monitor import EpisodeRecord, ResumableTensorboardLogger
 
-__all__ = ["RESUME_SEED_STRIDE", "Run", "check_resumed_task", "summary_text"]
+__all__ = ["RESUME_SEED_STRIDE", "CheckpointWriteError", "Run", "RunDirectoryInUse", "RunStopped", "check_resumed_task",
+           "summary_text"]
 
 #: a resumed run's collectors are seeded ``seed + RESUME_SEED_STRIDE * resumes``: it does not replay old episodes
 RESUME_SEED_STRIDE = 7919
+LOCK_FILE = ".lock"
+
+
+class RunStopped(RuntimeError):
+    """A run stopped for a reason it expects (the message says what happened and how to go on)."""
+
+
+class RunDirectoryInUse(RunStopped):
+    """Another live process trains in this run directory."""
+
+
+class CheckpointWriteError(RunStopped):
+    """A checkpoint could not be written; the previous one is intact."""
 
 
 class Run:
@@ -44,7 +67,10 @@ class Run:
         self.cfg, self.task = cfg, task
         self.dir = Path(cfg.out_dir) / cfg.run_name
         self.ckpt_path = self.dir / "checkpoint.pt"
-        if self.dir.exists() and any(self.dir.iterdir()) and not cfg.resume:
+        self._lock_fd: int | None = None
+        self._lock()  # first: a directory in use is refused as such
+        if any(p.name != LOCK_FILE for p in self.dir.iterdir()) and not cfg.resume:
+            self.close()
             raise FileExistsError(f"{self.dir} holds a run; pass --resume to continue it or --name to start another")
         self.record = EpisodeRecord(window=201)
         self.resumes = 0
@@ -52,7 +78,41 @@ class Run:
         self.eval_env: CylinderNavigationEnv | None = None
         self.next_eval = self.next_ckpt = 0
         self._logged_until = 0
+        self.saved_episodes: int | None = None  # episodes of the last checkpoint written (None: none yet)
         self.t0 = time.perf_counter()
+
+    # -- one writer per directory ---------------------------------------------------------------------------
+    def _lock(self) -> None:
+        """Take the directory's lock (``flock``: held while this process lives, whatever kills it)."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 64).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunDirectoryInUse(f"{self.dir} is in use by another training process (pid {holder}): wait for it "
+                                    "to finish or stop it, or train under another --name") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        self._lock_fd = fd
+        CLOSE_IN_WORKERS.add(fd)  # forked collector workers drop their copy
+
+    def close(self) -> None:
+        """Release the directory's lock (also released by the OS when the process ends)."""
+        if self._lock_fd is not None:
+            CLOSE_IN_WORKERS.discard(self._lock_fd)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def stopped(self, err: BaseException) -> RunStopped:
+        """A :class:`RunStopped` for ``err``, naming the last good checkpoint and how to continue."""
+        if self.saved_episodes is not None or self.ckpt_path.exists():
+            at = f" ({self.saved_episodes:,} episodes)" if self.saved_episodes is not None else ""
+            tail = f"its last checkpoint {self.ckpt_path}{at} is intact: rerun the same command with --resume"
+        else:
+            tail = "it wrote no checkpoint yet: rerun the same command to start it again"
+        return RunStopped(f"{self.cfg.run_name} stopped: {err}; {tail}")
 
     # -- start ----------------------------------------------------------------------------------------------
     def resume_state(self) -> dict | None:
@@ -64,7 +124,16 @@ class Run:
         check_resumed_task(state, self.cfg, self.ckpt_path)
         self.record.load_state_dict(state["record"])
         self.resumes = int(state["resumes"]) + 1
+        self.saved_episodes = self.record.count
         return state
+
+    def finished_summary(self) -> dict | None:
+        """The summary of a run resumed after it finished (its budget reached and ``summary.json`` written), or
+        None.  Resuming with a larger ``--episodes`` trains it further."""
+        path = self.dir / "summary.json"
+        if self.done and path.exists():
+            return json.loads(path.read_text())
+        return None
 
     @property
     def collector_seed(self) -> int:
@@ -133,10 +202,22 @@ class Run:
         """Write the checkpoint: the policy (network + what rebuilds it), the learner's state, the episode
         record, the RNG state, the resume count and the config."""
         cfg = self.cfg
-        save_checkpoint(self.ckpt_path, {
-            "policy": policy_payload(net, cfg.net_kwargs(), cfg.sensors, self.task), "trainer": learner_state,
-            "record": self.record.state_dict(), "rng": rng, "resumes": self.resumes, "config": asdict(cfg), **extra,
-        }, kind="training")
+        bad = [name for name, t in net.state_dict().items() if t.is_floating_point() and not bool(t.isfinite().all())]
+        if bad:  # never overwrite the last good checkpoint with a diverged network
+            steps = learner_state.get("steps_done", "?")
+            raise self.stopped(f"non-finite weights ({', '.join(bad)}) after {steps} gradient steps, not saved")
+        try:
+            save_checkpoint(self.ckpt_path, {
+                "policy": policy_payload(net, cfg.net_kwargs(), cfg.sensors, self.task), "trainer": learner_state,
+                "record": self.record.state_dict(), "rng": rng, "resumes": self.resumes, "config": asdict(cfg),
+                **extra,
+            }, kind="training")
+        except OSError as err:
+            what = (f"the previous checkpoint ({self.saved_episodes:,} episodes) is intact"
+                    if self.saved_episodes is not None else "no checkpoint was written before")
+            raise CheckpointWriteError(f"{cfg.run_name} stopped: writing {self.ckpt_path} failed ({err}); {what}: "
+                                       "free disk space or fix the permissions, then rerun with --resume") from err
+        self.saved_episodes = self.record.count
 
     def finish(self, save, net, policy, frames: int, gradient_steps: int, frames0: int, steps0: int,
                **extra) -> dict:

@@ -10,26 +10,40 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import sys
 import time
 
 import torch
 from tqdm import tqdm
 
 from envs.navigation import task_preset
+from navrl.backends.local_collectors import CollectorWorkerError
+from navrl.vracer.learner import NonFiniteError
 
 from .checkpoint import rng_state, set_rng_state
-from .config import SwimmerConfig
+from .config import SwimmerConfig, parse_args
 from .factories import check_backend, make_collector, make_learner
-from .run import Run, summary_text
+from .run import Run, RunStopped, summary_text
 
-__all__ = ["train"]
+__all__ = ["main", "train"]
 
 
 def train(cfg: SwimmerConfig) -> dict:
-    """Train one swimmer; returns the final evaluation summary (also written to <run>/summary.json)."""
+    """Train one swimmer; returns the final evaluation summary (also written to <run>/summary.json).
+
+    Expected faults (a collector out of restarts, a non-finite step, a checkpoint that cannot be written, a run
+    directory in use) raise :class:`~navrl.experiment.run.RunStopped`, whose message names the last good
+    checkpoint; `main` prints it as one line."""
     check_backend(cfg)
     task = task_preset(cfg.task)
-    run = Run(cfg, task)  # refuses a directory that holds another run
+    run = Run(cfg, task)  # locks the directory; refuses one that holds another run
+    try:
+        return _train(cfg, task, run)
+    finally:
+        run.close()
+
+
+def _train(cfg: SwimmerConfig, task, run: Run) -> dict:
     if cfg.workers > 0 and cfg.backend == "local":
         mp.set_start_method("fork", force=True)  # 0.1 s worker start instead of spawn's ~4 s
     torch.set_num_threads(cfg.threads)
@@ -40,6 +54,12 @@ def train(cfg: SwimmerConfig) -> dict:
     # resume: everything but the envs' episodes in flight, which restart
     state = run.resume_state()
     if state is not None:
+        finished = run.finished_summary()
+        if finished is not None:
+            if cfg.progress:
+                print(f"{run.dir} is finished ({run.record.count:,} of {cfg.episodes:,} episodes, summary.json): "
+                      "nothing to resume; pass a larger --episodes to train it further")
+            return finished
         ac.net.load_state_dict(state["policy"]["net"])
         trainer.load_state_dict(state["trainer"])
         set_rng_state(state["rng"])
@@ -74,13 +94,29 @@ def train(cfg: SwimmerConfig) -> dict:
             run.after_batch(ac.policy, save)
             if run.done:
                 break
+    except (CollectorWorkerError, NonFiniteError) as err:
+        raise run.stopped(err) from err
     finally:
         bar.close()
         collector.shutdown()
 
     # 8. last checkpoint, exported policy, final deterministic evaluation, figures and summary
     summary = run.finish(save, ac.net, ac.policy, trainer.frames, trainer.steps_done, frames0, steps0,
-                         collector_restarts=getattr(collector, "restarts", 0))
+                         collector_restarts=getattr(collector, "restarts", 0),
+                         collector_failures=list(getattr(collector, "failures", [])),
+                         skipped_steps=trainer.skipped_steps)
     if cfg.progress:
         print(summary_text(summary, run.dir))
     return summary
+
+
+def main(defaults: SwimmerConfig, description: str | None = None, argv: list[str] | None = None) -> int:
+    """A training recipe's command line: ``--flags`` over ``defaults``, `train`, and an expected fault as one
+    ``error:`` line (exit code 1) instead of a traceback."""
+    cfg = parse_args(defaults, argv, description=description)
+    try:
+        train(cfg)
+    except (RunStopped, FileExistsError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    return 0

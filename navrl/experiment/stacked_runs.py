@@ -33,9 +33,9 @@ from tqdm import tqdm
 from envs.navigation import task_preset
 from navrl.experiment.config import SwimmerConfig
 from navrl.experiment.factories import make_buffer, make_collector, make_network, observation_dim
-from navrl.experiment.run import Run
+from navrl.experiment.run import Run, RunStopped
 from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
-from navrl.vracer.learner import observe_batch, step_diagnostics
+from navrl.vracer.learner import NonFiniteError, observe_batch, step_diagnostics
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import actor_critic_modules
 from navrl.vracer.replay import ReFERReplayBuffer
@@ -68,6 +68,9 @@ def check_stackable(configs: list[SwimmerConfig]) -> None:
             raise ValueError(f"stacked runs need one observation size: {cfg.sensors} gives "
                              f"{observation_dim(cfg.sensors)} values, {configs[0].sensors} "
                              f"{observation_dim(configs[0].sensors)}; train them in separate stacks")
+        if cfg.on_nonfinite != "stop":
+            raise ValueError("stacked runs step together and stop at a non-finite step (on_nonfinite='stop'); "
+                             "train a run alone to skip such minibatches")
         if torch.device(cfg.device).type != "cpu":
             raise ValueError(f"stacked runs train on the CPU (device={cfg.device!r} is not supported yet: the "
                              "per-run acting views and the memory arena are host-side); use train(cfg) per run")
@@ -153,7 +156,15 @@ class MultiRunTrainer:
 
         # 1. each run's network, initialised from its seed exactly as `train` does; each run's RNG stream
         #    continues from there (what `train` draws after building its network)
-        runs = [Run(cfg, task) for cfg in configs]  # each refuses a directory holding another run
+        runs: list[Run] = []
+        try:
+            for cfg in configs:  # each locks its directory and refuses one that holds another run
+                runs.append(Run(cfg, task))
+        except BaseException:
+            for run in runs:
+                run.close()
+            raise
+        self._runs_to_close = runs
         nets, streams = [], []
         for cfg in configs:
             nets.append(make_network(cfg).module)
@@ -171,12 +182,16 @@ class MultiRunTrainer:
             self.runs.append(_Stacked(run, k, rng, buffer, policy))
         # 4. the stacked learner
         self.learner = StackedVRACER(self.loss, [r.buffer for r in self.runs], arena, batch_size=cfg0.batch_size,
-                                     lr=cfg0.lr, lr_anneal=cfg0.anneal)
+                                     lr=cfg0.lr, lr_anneal=cfg0.anneal, names=[c.run_name for c in configs])
 
         # resume: everything but the envs' episodes in flight, which restart (as in `train`)
         for r in self.runs:
             state = r.run.resume_state()
             if state is not None:
+                r.summary = r.run.finished_summary()
+                if r.summary is not None:  # finished before: nothing to train, its summary stands
+                    r.finished = True
+                    continue
                 self._load(r, state)
             r.run.open()
             with r.rng:  # the collector is built where `train` builds it in the run's RNG stream
@@ -249,14 +264,19 @@ class MultiRunTrainer:
                          disable=not self.show, position=self.position, dynamic_ncols=True,
                          desc="+".join(dict.fromkeys(c.sensors for c in self.configs)) + f" x{len(self.runs)}")
         try:
-            for r in self.runs:
+            for r in self.live:
                 if r.run.done:  # resumed at its budget: only the outputs are missing
                     self._finish(r)
             while self.live:
                 t = time.perf_counter()
                 self.collect()
                 t1 = time.perf_counter()
-                self.learn()
+                try:
+                    self.learn()
+                except NonFiniteError as err:  # the stack stops: every run keeps its last good checkpoint
+                    raise RunStopped(f"stacked runs {', '.join(r.cfg.run_name for r in self.live)} stopped: {err}; "
+                                     "their last checkpoints are intact: rerun the same command with --resume"
+                                     ) from err
                 now = time.perf_counter()
                 log_now = now - last_log > 5.0
                 self.after_batch(log_diagnostics=log_now)
@@ -275,11 +295,14 @@ class MultiRunTrainer:
         return [r.summary for r in self.runs]
 
     def close(self) -> None:
-        """Shut the live runs' collectors down and give the process its RNG state back."""
+        """Shut the live runs' collectors down, release the run directories and give the process its RNG state
+        back."""
         for r in self.live:
             if r.collector is not None:
                 r.collector.shutdown()
                 r.collector = None
+        for run in self._runs_to_close:
+            run.close()
         torch.set_rng_state(self._outer_rng)
 
     # -- per-run chores -------------------------------------------------------------------------------------
@@ -287,7 +310,7 @@ class MultiRunTrainer:
         """Run `r`'s learner in `VRACERTrainer.state_dict(network=False)`'s format (a `torch.optim.Adam` state; the
         network is saved with the policy), so that a stacked run resumes alone and a single run inside a stack."""
         return {"buffer": r.buffer.state_dict(), "optimizer": self.learner.optimizer.run_state_dict(r.index),
-                "frames": r.frames, "steps_done": r.steps_done, "base_lr": [float(r.cfg.lr)]}
+                "frames": r.frames, "steps_done": r.steps_done, "base_lr": [float(r.cfg.lr)], "skipped_steps": 0}
 
     def _save(self, r: _Stacked) -> None:
         r.run.save(self.stack.net(r.index, **r.cfg.net_kwargs()), self._learner_state(r),

@@ -27,7 +27,28 @@ from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.refer import annealed
 from navrl.vracer.replay import ReFERReplayBuffer
 
-__all__ = ["VRACERTrainer", "evaluate_policy", "gradient_steps_owed", "observe_batch", "step_diagnostics"]
+__all__ = ["NON_FINITE_ACTIONS", "NonFiniteError", "VRACERTrainer", "all_finite", "evaluate_policy",
+           "gradient_steps_owed", "observe_batch", "step_diagnostics"]
+
+#: what a step does with a non-finite loss or gradient: raise `NonFiniteError`, or skip the step and count it
+NON_FINITE_ACTIONS = ("stop", "skip")
+
+
+class NonFiniteError(FloatingPointError):
+    """A gradient step met a non-finite loss, gradient or weight; nothing non-finite was applied or saved."""
+
+    def __init__(self, quantity: str, step: int, where: str = ""):
+        self.quantity, self.step = quantity, int(step)
+        super().__init__(f"non-finite {quantity} at gradient step {step:,}{where}: the step was not applied (a "
+                         "lower --lr, or --on-nonfinite skip to skip such minibatches and count them)")
+
+
+def all_finite(tensors) -> bool:
+    """Whether every element of ``tensors`` is finite: an inf or NaN anywhere makes the sum of their sums
+    non-finite (one sync; a sum that overflows float32 counts as non-finite too, a divergence all the same).
+    The cheapest complete check measured: ~2x faster than a total norm."""
+    tensors = [t for t in tensors if t is not None]
+    return not tensors or bool(torch.isfinite(torch.stack([t.sum() for t in tensors]).sum()))
 
 #: the loss's outputs logged as ``loss/<key>`` and ``refer/<key>``
 LOSS_KEYS = ("loss_policy", "loss_value", "loss_kl")
@@ -80,6 +101,9 @@ class VRACERTrainer:
         warmup_frames: ``N_min``: no gradient step before the memory holds this many transitions; afterwards
             the number of steps is ``(frames seen - N_min) / F``.
         lr_anneal: ``A`` of the learning-rate schedule (the paper uses the ``A`` of ``c_max``).
+        on_nonfinite: a step whose loss or gradient is not finite is not applied (no Adam step, no memory update);
+            ``"stop"`` raises :class:`NonFiniteError`, ``"skip"`` drops that minibatch and counts it in
+            ``skipped_steps``.
     """
 
     def __init__(
@@ -91,7 +115,12 @@ class VRACERTrainer:
         frames_per_gradient_step: float = 1.0,
         warmup_frames: int = 10_000,
         lr_anneal: float = 5e-7,
+        on_nonfinite: str = "stop",
     ):
+        if on_nonfinite not in NON_FINITE_ACTIONS:
+            raise ValueError(f"on_nonfinite must be one of {NON_FINITE_ACTIONS}, got {on_nonfinite!r}")
+        self.on_nonfinite = on_nonfinite
+        self.skipped_steps = 0
         self.buffer, self.loss, self.optimizer = buffer, loss, optimizer
         self.frames_per_gradient_step = float(frames_per_gradient_step)
         self.warmup_frames = int(warmup_frames)
@@ -120,6 +149,15 @@ class VRACERTrainer:
         total = out["loss_policy"] + out["loss_value"] + out["loss_kl"]
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
+        grads = [p.grad for group in self.optimizer.param_groups for p in group["params"]]
+        if not all_finite([total.detach(), *grads]):  # one check for both; the message says which
+            quantity = "loss" if not torch.isfinite(total) else "gradient"
+            if self.on_nonfinite == "stop":
+                raise NonFiniteError(quantity, k)
+            self.optimizer.zero_grad(set_to_none=True)
+            self.skipped_steps += 1
+            self.steps_done += 1  # the step is owed no more: a poisoned minibatch is not retried
+            return out
         self.optimizer.step()
         self.buffer.update_replayed(sample)
         self.steps_done += 1
@@ -179,7 +217,7 @@ class VRACERTrainer:
         caller that saves them itself, as a run does with its policy), optimiser and frame accounting; tensors and
         scalars only."""
         state = {"buffer": self.buffer.state_dict(), "optimizer": self.optimizer.state_dict(), "frames": self.frames,
-                 "steps_done": self.steps_done, "base_lr": list(self.base_lr)}
+                 "steps_done": self.steps_done, "base_lr": list(self.base_lr), "skipped_steps": self.skipped_steps}
         if network:
             state["loss"] = self.loss.state_dict()
         return state
@@ -192,6 +230,7 @@ class VRACERTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.frames, self.steps_done = int(state["frames"]), int(state["steps_done"])
         self.base_lr = list(state["base_lr"])
+        self.skipped_steps = int(state.get("skipped_steps", 0))
 
 
 @torch.no_grad()

@@ -27,6 +27,7 @@ from tensordict import TensorDict
 from torch import Tensor
 
 from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
+from navrl.vracer.learner import NonFiniteError, all_finite
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.refer import annealed
 from navrl.vracer.replay import ReFERReplayBuffer, sample_distinct_rows
@@ -45,10 +46,12 @@ class StackedVRACER:
         arena: the shared memory arena.
         batch_size: B, distinct steps per run and step.
         lr, lr_anneal: base learning rate and ``A`` of ``lr / (1 + A k)`` (k: each run's gradient-step count).
+        names: the runs' names, for the message of a non-finite step (which always stops: runs that step together
+            cannot skip one run's minibatch; train that run alone with ``on_nonfinite="skip"``).
     """
 
     def __init__(self, loss: VRACERLoss, buffers: Sequence[ReFERReplayBuffer], arena: MemoryArena, *,
-                 batch_size: int, lr: float, lr_anneal: float):
+                 batch_size: int, lr: float, lr_anneal: float, names: Sequence[str] | None = None):
         stack = loss.stack
         if stack is None:
             raise ValueError("StackedVRACER needs the VRACERLoss of stacked runs (VRACERLoss([module, ...]))")
@@ -62,6 +65,7 @@ class StackedVRACER:
         self.optimizer = StackedAdam(stack.parameters(), lr=lr)
         self.base_lr, self.lr_anneal = float(lr), float(lr_anneal)
         self.batch_size = int(batch_size)
+        self.names = list(names) if names is not None else [f"run {k}" for k in range(stack.runs)]
         # compiled kernels serve after the first all-runs step (see VRACERLoss's `compile`)
         self._compiled_ready = False
         self._run_index: dict[tuple[int, ...], tuple[Tensor | None, Tensor, tuple[Tensor, Tensor]]] = {}
@@ -114,9 +118,12 @@ class StackedVRACER:
                              keys.scale: take("scale"), keys.retrace_target: targets.view(n, B),
                              keys.beta: schedule[:, :1], keys.c_max: schedule[:, 1:]}, batch_size=[n])
         out = self.loss(sample, runs=selected)
-        total = (out["loss_policy"] + out["loss_value"] + out["loss_kl"]).sum()
+        losses = out["loss_policy"] + out["loss_value"] + out["loss_kl"]
+        total = losses.sum()
         self.optimizer.zero_grad()
         total.backward()
+        if not all_finite([total.detach(), *(p.grad for p in self.stack.parameters())]):
+            self._non_finite(runs, losses.detach(), selected)
         self.optimizer.step(runs, lrs)
         with torch.no_grad():
             far_delta, truncated = self.arena.update_replayed(
@@ -130,3 +137,13 @@ class StackedVRACER:
             buf.storage.add_far_count(delta)
             buf.finish_replay_update(slots_by_run[i][ends[i]] if has_ends[i] else slots[:0])
         return out.detach()
+
+    def _non_finite(self, runs: tuple[int, ...], losses: Tensor, selected: Tensor | None) -> None:
+        """Raise :class:`NonFiniteError` naming the runs whose loss or gradient is not finite (before any update)."""
+        bad_loss = [runs[i] for i in (~torch.isfinite(losses)).nonzero().flatten().tolist()]
+        grads = [p.grad if selected is None else p.grad.index_select(0, selected) for p in self.stack.parameters()]
+        bad_grad = [runs[i] for i in range(len(runs)) if not all_finite([g[i] for g in grads])]
+        bad = bad_loss or bad_grad
+        step = self.buffers[bad[0]].gradient_steps if bad else 0
+        raise NonFiniteError("loss" if bad_loss else "gradient", step,
+                             f" of {', '.join(self.names[k] for k in bad) or 'a stacked run'}")

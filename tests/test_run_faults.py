@@ -1,0 +1,223 @@
+"""A run survives its own processes: a killed collector worker, a killed trainer, a non-finite step, two trainers on
+one directory, a checkpoint that cannot be written.  Real processes and real signals where the fault is a process's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from navrl.experiment import checkpoint as checkpoint_module
+from navrl.experiment.checkpoint import load_checkpoint
+from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.export import tensorboard_scalars
+from navrl.experiment.run import CheckpointWriteError, Run, RunDirectoryInUse, RunStopped
+from navrl.experiment.single_run import train
+from navrl.vracer.replay import ReFERReplayBuffer
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = dict(sensors="flow_blind", envs_per_worker=16, frames_per_batch=128, warmup_frames=600, batch_size=64,
+            memory_size=4096, eval_every=10**6, eval_episodes=16, final_eval_episodes=32, checkpoint_every=50,
+            compile=False, progress=False)
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _launch(tmp_path: Path, name: str, **overrides) -> subprocess.Popen:
+    """`train` in a child process (its own process group is not needed: the test signals PIDs)."""
+    cfg = {**TINY, "out_dir": str(tmp_path), "name": name, **overrides}
+    code = ("import sys\nfrom navrl.experiment.config import SwimmerConfig\n"
+            "from navrl.experiment.single_run import main\n"
+            f"sys.exit(main(SwimmerConfig(**{cfg!r}), argv=[]))")
+    return subprocess.Popen([sys.executable, "-c", code], env=ENV, cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _children(pid: int) -> list[int]:
+    """Live child processes of ``pid`` (Linux /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid and fields[0] != "Z":
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie has exited (its new parent may be slow to reap it)
+
+
+def _collector_workers(pid: int) -> list[int]:
+    """The trainer's forked collector workers: children running the trainer's own command line."""
+    own = Path(f"/proc/{pid}/cmdline").read_bytes()
+    return [c for c in _children(pid) if Path(f"/proc/{c}/cmdline").read_bytes() == own]
+
+
+def _wait_for(predicate, proc: subprocess.Popen, seconds: float = 240.0):
+    deadline = time.time() + seconds
+    while time.time() < deadline:
+        value = predicate()
+        if value:
+            return value
+        assert proc.poll() is None, f"the run ended early:\n{proc.stderr.read()[-3000:]}"
+        time.sleep(0.2)
+    raise AssertionError("timed out")
+
+
+def _episodes_saved(ckpt: Path) -> int:
+    try:
+        return int(load_checkpoint(ckpt)["record"]["returns"].numel())
+    except Exception:  # not written yet (or being replaced)
+        return 0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_killed_local_worker_is_restarted_and_the_run_finishes(tmp_path):
+    proc = _launch(tmp_path, "w", workers=1, episodes=300)
+    ckpt = tmp_path / "w" / "checkpoint.pt"
+    _wait_for(lambda: _episodes_saved(ckpt) >= 100, proc)
+    workers = _wait_for(lambda: _collector_workers(proc.pid), proc)
+    os.kill(workers[0], signal.SIGKILL)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    assert "restart" in err and "exit code -9" in err  # logged: which worker, how it ended
+    summary = json.loads((tmp_path / "w" / "summary.json").read_text())
+    assert summary["collector_restarts"] == 1 and summary["episodes"] >= 300
+    assert "worker 0 (exit code -9)" in summary["collector_failures"][0]
+    steps = [s for s, _ in tensorboard_scalars(tmp_path / "tensorboard" / "w", "episode/reward")]
+    assert steps == list(range(1, summary["episodes"] + 1)), "one point per episode, none lost or doubled"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_no_process_of_a_killed_trainer_outlives_it(tmp_path):
+    proc = _launch(tmp_path, "k", workers=2, episodes=10**6)
+    _wait_for(lambda: (tmp_path / "k" / "config.json").exists() and len(_collector_workers(proc.pid)) == 2, proc)
+    family = _children(proc.pid)  # the workers and any helper process (e.g. multiprocessing's resource tracker)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(_alive(p) for p in family):
+        time.sleep(0.2)
+    assert not [p for p in family if _alive(p)], "processes of the killed run still alive after 10 s"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_worker_out_of_restarts_stops_with_one_clear_line(tmp_path):
+    proc = _launch(tmp_path, "s", workers=1, episodes=10**6, max_restarts=0)
+    ckpt = tmp_path / "s" / "checkpoint.pt"
+    _wait_for(lambda: _episodes_saved(ckpt) >= 50, proc)
+    os.kill(_wait_for(lambda: _collector_workers(proc.pid), proc)[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1
+    assert "Traceback" not in err, err[-3000:]
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("error: s stopped: collector worker 0 (exit code -9)") and "--resume" in line
+    assert str(ckpt) in line and _episodes_saved(ckpt) >= 50
+
+
+def _poison_after(monkeypatch, good_samples: int, times: int = 10**9) -> list[int]:
+    """Make the memory hand out minibatches with a NaN observation after `good_samples` good ones (a test hook on
+    the real sampling path); returns the count of poisoned ones."""
+    real = ReFERReplayBuffer.sample
+    calls, poisoned = [0], [0]
+
+    def sample(self, *args, **kwargs):
+        td = real(self, *args, **kwargs)
+        calls[0] += 1
+        if calls[0] > good_samples and poisoned[0] < times:
+            poisoned[0] += 1
+            obs = td.get("observation").clone()
+            obs[0, 0] = float("nan")
+            td.set("observation", obs)
+        return td
+
+    monkeypatch.setattr(ReFERReplayBuffer, "sample", sample)
+    return poisoned
+
+
+def test_a_non_finite_step_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    saved: list[dict] = []
+    real_save = Run.save
+
+    def save(self, net, *args, **kwargs):
+        real_save(self, net, *args, **kwargs)
+        saved.append({k: v.clone() for k, v in net.state_dict().items()})
+
+    monkeypatch.setattr(Run, "save", save)
+    _poison_after(monkeypatch, good_samples=1500)
+    cfg = SwimmerConfig(**{**TINY, "out_dir": str(tmp_path), "name": "nan", "workers": 0, "episodes": 10**6})
+    with pytest.raises(RunStopped, match=r"non-finite loss at gradient step 1,500") as info:
+        train(cfg)
+    assert "--resume" in str(info.value) and saved, "a checkpoint was written before the poisoned step"
+    state = load_checkpoint(tmp_path / "nan" / "checkpoint.pt")
+    net = state["policy"]["net"]
+    assert all(torch.isfinite(v).all() for v in net.values())
+    assert all(torch.equal(net[k], saved[-1][k]) for k in net), "the checkpoint is the last good save"
+    assert state["trainer"]["steps_done"] < 1500
+
+
+def test_skip_mode_drops_the_poisoned_minibatches_and_counts_them(tmp_path, monkeypatch):
+    poisoned = _poison_after(monkeypatch, good_samples=300, times=7)
+    cfg = SwimmerConfig(**{**TINY, "out_dir": str(tmp_path), "name": "skip", "workers": 0, "episodes": 150,
+                           "on_nonfinite": "skip"})
+    summary = train(cfg)
+    assert poisoned[0] == 7 and summary["skipped_steps"] == 7
+    net = load_checkpoint(tmp_path / "skip" / "checkpoint.pt")["policy"]["net"]
+    assert all(torch.isfinite(v).all() for v in net.values())
+
+
+def test_two_trainers_on_one_directory_and_a_resume_after_sigkill(tmp_path):
+    proc = _launch(tmp_path, "d", workers=0, episodes=10**6)
+    ckpt = tmp_path / "d" / "checkpoint.pt"
+    _wait_for(lambda: _episodes_saved(ckpt) >= 50, proc)
+    second = SwimmerConfig(**{**TINY, "out_dir": str(tmp_path), "name": "d", "workers": 0, "episodes": 150})
+    for cfg in (second, dataclasses.replace(second, resume=True)):
+        with pytest.raises(RunDirectoryInUse, match=rf"in use by another training process \(pid {proc.pid}\)"):
+            train(cfg)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    resumed = dataclasses.replace(second, resume=True, episodes=_episodes_saved(ckpt) + 40)
+    summary = train(resumed)  # no manual clean-up: the killed run's lock went with it
+    assert summary["resumes"] == 1
+    again = train(resumed)  # resuming a finished run says so and changes nothing
+    assert again == json.loads(json.dumps(summary))
+
+
+def test_a_failing_checkpoint_write_leaves_the_previous_one(tmp_path, monkeypatch):
+    real_save, writes = torch.save, [0]
+
+    def failing_save(obj, f, *args, **kwargs):
+        writes[0] += 1
+        if writes[0] > 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_save(obj, f, *args, **kwargs)
+
+    monkeypatch.setattr(checkpoint_module.torch, "save", failing_save)
+    cfg = SwimmerConfig(**{**TINY, "out_dir": str(tmp_path), "name": "disk", "workers": 0, "episodes": 10**6})
+    with pytest.raises(CheckpointWriteError, match=r"No space left on device.*previous checkpoint \(\d[\d,]* "
+                                                   r"episodes\) is intact") as info:
+        train(cfg)
+    assert "--resume" in str(info.value)
+    monkeypatch.setattr(checkpoint_module.torch, "save", real_save)
+    state = load_checkpoint(tmp_path / "disk" / "checkpoint.pt")  # the second write: intact and loadable
+    assert state["record"]["returns"].numel() >= 100
+    assert not list((tmp_path / "disk").glob(".*.tmp")), "no half-written temporary file is left"
