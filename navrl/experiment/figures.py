@@ -334,3 +334,32 @@ def fig_naive_sensitivity(rows: list[dict]):
     ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
     return fig
+
+
+def fig_ablation_curves(panels: list[tuple[dict, dict, dict]]) -> Figure:
+    """Each ablation's periodic-evaluation curves against its baseline's (`recipes/ablations.py`): one panel per
+    ablation, ``(row, curves, baseline_curves)`` with ``row`` from `navrl.experiment.ablations.compare`; baseline
+    seeds grey, ablation seeds coloured, both final 5-seed means dashed."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.7), squeeze=False, sharey=True)
+    colors = plt.get_cmap("tab10").colors
+    for ax, (row, curves, baseline) in zip(axes[0], panels, strict=True):
+        for i, points in enumerate(baseline.values()):
+            steps, values = zip(*points, strict=True)
+            ax.plot(steps, [100 * v for v in values], "-", lw=0.9, color="0.65",
+                    label="baseline seeds" if i == 0 else None)
+        for i, (run, points) in enumerate(curves.items()):
+            steps, values = zip(*points, strict=True)
+            ax.plot(steps, [100 * v for v in values], "o-", ms=2.5, lw=1.1, color=colors[i % 10],
+                    label=run.rsplit("_", 1)[-1])
+        ax.axhline(row["baseline_mean_percent"], color="0.4", ls="--", lw=0.9,
+                   label=f"baseline final {row['baseline_mean_percent']:.1f} %")
+        ax.axhline(row["success_mean_percent"], color="k", ls="--", lw=0.9,
+                   label=f"ablation final {row['success_mean_percent']:.1f} %")
+        ax.set_title(f"{row['name']}\n{row['what']}", fontsize=8)
+        ax.set_xlabel("training episode")
+        ax.set_ylim(0, 101)
+        ax.legend(loc="upper left", fontsize=6)
+    axes[0][0].set_ylabel("periodic evaluation success (%)")
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,85 @@
+"""Ablations of the study: one change at a time, 5 seeds on the swimmer it concerns, against the study's baseline.
+
+An ablation is a `reproduce.py` study of one swimmer with one change (hyper-parameters through ``--set`` or
+``--paper``, a longer budget, another flow), written to ``results/ablations/<name>/`` in the study's own format
+(``runs.csv``, ``periodic_evaluations.csv``, ``summary.json``, figures, policies).  `compare` reads it beside the
+baseline study of the same task and swimmer: the 5-seed mean ± std of each and the difference in units of the
+baseline's std.  Every ablation evaluates on the common evaluation episodes (nothing is tuned on them).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .study import mean_std
+
+__all__ = ["ABLATIONS", "Ablation", "compare", "evaluation_curves", "read_runs"]
+
+
+@dataclass(frozen=True)
+class Ablation:
+    """One change against a baseline study: which swimmer, on which task, what changed, and how it is run."""
+
+    name: str
+    swimmer: str
+    what: str  # one line for the table: what changed against the baseline
+    reproduce_args: tuple[str, ...] = ()  # extra `recipes/reproduce.py` arguments that make the change
+    task: str = "published"
+    seeds: int = 5
+    extra: dict = field(default_factory=dict)
+
+    def command(self, out: Path) -> list[str]:
+        """The `recipes/reproduce.py` arguments of this ablation."""
+        return ["--task", self.task, "--swimmers", self.swimmer, "--seeds", str(self.seeds), "--out", str(out),
+                *self.reproduce_args]
+
+
+#: the ablations the two studies call for (see docs/study.md, "Ablations"); each is run by
+#: ``python recipes/ablations.py run <name>`` and lands in results/ablations/<name>/
+ABLATIONS = {a.name: a for a in (
+    Ablation("flow_blind_paper", "flow_blind", "the letter's V-RACER values (--paper: lr 1e-4, N 2^18, "
+             "N_min 2^15, F 1)", ("--paper",)),
+    Ablation("flow_blind_lr1e-4", "flow_blind", "learning rate 1e-4 (ours 5e-4), all else ours",
+             ("--set", "lr=0.0001")),
+    Ablation("flow_blind_memory2e18", "flow_blind", "memory N = 2^18 (ours 2^16), all else ours",
+             ("--set", "memory_size=262144")),
+    Ablation("flow_blind_cmax2", "flow_blind", "ReF-ER C = 2 (ours 4): a tighter trust region, all else ours",
+             ("--set", "c_max=2.0")),
+    Ablation("vorticity_40k", "vorticity", "40,000 training episodes (ours 20,000)", ("--episodes", "40000")),
+)}
+
+
+def read_runs(folder: Path, swimmer: str) -> list[dict]:
+    """The rows of a study's ``runs.csv`` for one swimmer (success as a fraction)."""
+    with open(Path(folder) / "runs.csv") as fh:
+        return [row for row in csv.DictReader(fh) if row["swimmer"] == swimmer]
+
+
+def evaluation_curves(folder: Path, swimmer: str) -> dict[str, list[tuple[int, float]]]:
+    """Each run's periodic evaluations (training episode, success) from a study's ``periodic_evaluations.csv``."""
+    curves: dict[str, list[tuple[int, float]]] = {}
+    with open(Path(folder) / "periodic_evaluations.csv") as fh:
+        for row in csv.DictReader(fh):
+            if row["run"].startswith(f"{swimmer}_seed"):
+                curves.setdefault(row["run"], []).append((int(row["training_episode"]),
+                                                          float(row["eval_success_rate"])))
+    return curves
+
+
+def compare(ablation: Ablation, folder: Path, baseline: Path) -> dict:
+    """The ablation's table row: 5-seed mean ± std of the final success (percent) beside the baseline's, and the
+    difference in units of the baseline's std (None when the baseline has one run)."""
+    ours = [100 * float(r["success_rate"]) for r in read_runs(folder, ablation.swimmer)]
+    base = [100 * float(r["success_rate"]) for r in read_runs(baseline, ablation.swimmer)]
+    if not ours or not base:
+        raise ValueError(f"no {ablation.swimmer} runs in {folder if not ours else baseline}/runs.csv")
+    (m, s), (bm, bs) = mean_std(ours), mean_std(base)
+    diff = (m - bm) / bs if bs else None
+    return {"name": ablation.name, "swimmer": ablation.swimmer, "task": ablation.task, "what": ablation.what,
+            "runs": len(ours), "success_mean_percent": m, "success_std_percent": s, "baseline_mean_percent": bm,
+            "baseline_std_percent": bs, "difference_in_baseline_std": diff,
+            "per_seed_percent": ours, "baseline_per_seed_percent": base,
+            "beyond_two_std": diff is not None and math.fabs(diff) > 2}

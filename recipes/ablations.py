@@ -1,0 +1,84 @@
+"""Run the study's ablations and tabulate them against the baseline study (`navrl.experiment.ablations`).
+
+    python recipes/ablations.py list                                  # the ablations and what each changes
+    OMP_NUM_THREADS=1 python recipes/ablations.py run flow_blind_paper   # 5 seeds -> results/ablations/<name>/
+    python recipes/ablations.py table                                 # every finished ablation vs its baseline
+
+`run` is `recipes/reproduce.py` on the ablation's swimmer with its change (extra arguments after `--` go to
+reproduce.py, e.g. `-- --resume` or `-- --processes 1`); the baseline of an ablation on task T is
+`results/study_<T>/`.  `table` writes `results/ablations/ablations.csv`, `summary.json` and
+`figures/ablation_curves.png`, and prints the table as Markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from navrl.experiment.ablations import ABLATIONS, compare, evaluation_curves
+from navrl.experiment.figures import fig_ablation_curves
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    sub.add_parser("list", help="the ablations")
+    run = sub.add_parser("run", help="train and evaluate one ablation (5 seeds)")
+    run.add_argument("name", choices=sorted(ABLATIONS))
+    run.add_argument("reproduce_args", nargs=argparse.REMAINDER, help="after --: more reproduce.py arguments")
+    table = sub.add_parser("table", help="tabulate the finished ablations against their baselines")
+    table.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
+    args = p.parse_args(argv)
+
+    if args.command == "list":
+        for a in ABLATIONS.values():
+            print(f"{a.name:24s} {a.swimmer:11s} {a.task:10s} {a.what}")
+        return 0
+    if args.command == "run":
+        a = ABLATIONS[args.name]
+        extra = [x for x in args.reproduce_args if x != "--"]
+        cmd = [sys.executable, str(ROOT / "recipes" / "reproduce.py"),
+               *a.command(ROOT / "results" / "ablations" / a.name), *extra]
+        print(" ".join(cmd[1:]), flush=True)
+        return subprocess.run(cmd).returncode  # the study's own script, with this ablation's arguments
+
+    out = args.results / "ablations"
+    rows, panels = [], []
+    for a in ABLATIONS.values():
+        folder, baseline = out / a.name, args.results / f"study_{a.task}"
+        if not (folder / "runs.csv").exists():
+            continue
+        row = compare(a, folder, baseline)
+        rows.append(row)
+        panels.append((row, evaluation_curves(folder, a.swimmer), evaluation_curves(baseline, a.swimmer)))
+    if not rows:
+        print(f"no finished ablation under {out}/ (run one: python recipes/ablations.py run NAME)")
+        return 1
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    fig_ablation_curves(panels).savefig(out / "figures" / "ablation_curves.png", dpi=110)
+    (out / "summary.json").write_text(json.dumps(rows, indent=2))
+    keys = ["name", "swimmer", "task", "what", "runs", "success_mean_percent", "success_std_percent",
+            "baseline_mean_percent", "baseline_std_percent", "difference_in_baseline_std"]
+    with open(out / "ablations.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    print("| ablation | what changed | ours (5 seeds) | baseline | difference (baseline std) |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        diff = "n/a" if r["difference_in_baseline_std"] is None else f"{r['difference_in_baseline_std']:+.1f}"
+        print(f"| {r['name']} | {r['what']} | {r['success_mean_percent']:.1f} ± {r['success_std_percent'] or 0:.1f} % "
+              f"| {r['baseline_mean_percent']:.1f} ± {r['baseline_std_percent'] or 0:.1f} % | {diff} |")
+    print(f"wrote {out}/ablations.csv, summary.json, figures/ablation_curves.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

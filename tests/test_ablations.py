@@ -1,0 +1,58 @@
+"""The ablation table: each ablation's 5-seed result against its baseline study, from the study's own files."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from navrl.experiment.ablations import ABLATIONS, compare
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _recipe(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / "ablations.py"), *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def _study(folder: Path, swimmer: str, successes: list[float]) -> None:
+    folder.mkdir(parents=True)
+    with open(folder / "runs.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["swimmer", "seed", "success_rate"])
+        w.writerows([swimmer, i, s] for i, s in enumerate(successes))
+        w.writerow(["velocity", 0, 1.0])  # another swimmer's row is not read
+    with open(folder / "periodic_evaluations.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["run", "training_episode", "eval_success_rate"])
+        for i, s in enumerate(successes):
+            w.writerows([[f"{swimmer}_seed{i}", 2000, s / 2], [f"{swimmer}_seed{i}", 4000, s]])
+
+
+def test_the_table_compares_with_the_baseline_in_its_std(tmp_path):
+    _study(tmp_path / "study_published", "flow_blind", [0.10, 0.20, 0.30])
+    _study(tmp_path / "ablations" / "flow_blind_paper", "flow_blind", [0.40, 0.40, 0.40])
+    row = compare(ABLATIONS["flow_blind_paper"], tmp_path / "ablations" / "flow_blind_paper",
+                  tmp_path / "study_published")
+    assert row["baseline_mean_percent"] == pytest.approx(20.0) and row["baseline_std_percent"] == pytest.approx(10.0)
+    assert row["success_mean_percent"] == pytest.approx(40.0)
+    assert row["difference_in_baseline_std"] == pytest.approx(2.0)
+    done = _recipe("table", "--results", str(tmp_path))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "| flow_blind_paper |" in done.stdout and "+2.0 |" in done.stdout
+    out = tmp_path / "ablations"
+    rows = list(csv.DictReader(open(out / "ablations.csv")))
+    assert [r["name"] for r in rows] == ["flow_blind_paper"]  # only the finished ablation
+    assert json.loads((out / "summary.json").read_text())[0]["runs"] == 3
+    assert (out / "figures" / "ablation_curves.png").stat().st_size > 10_000
+
+
+def test_each_ablation_is_a_reproduce_command():
+    a = ABLATIONS["vorticity_40k"]
+    assert a.command(Path("x")) == ["--task", "published", "--swimmers", "vorticity", "--seeds", "5", "--out", "x",
+                                    "--episodes", "40000"]
+    assert all(a.seeds == 5 for a in ABLATIONS.values())
+    assert _recipe("table", "--results", "/nonexistent").returncode == 1
