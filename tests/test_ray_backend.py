@@ -27,6 +27,7 @@ from navrl.backends.ray_sweep import run_on_ray
 from navrl.experiment.checkpoint import load_checkpoint
 from navrl.experiment.config import SwimmerConfig, parse_args
 from navrl.experiment.factories import make_collector, make_learner
+from navrl.experiment.run import RunStopped
 from navrl.experiment.single_run import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -207,8 +208,10 @@ def test_killed_worker_without_restarts_stops_with_checkpoint_intact(tmp_path, l
     ckpt = tmp_path / "fatal" / "checkpoint.pt"
     kill = {}
     thread = _kill_after_checkpoint(ckpt, "navrl/fatal/g0/w1", 40, kill)
-    with pytest.raises(CollectorWorkerError, match=r"worker 1 \(navrl/fatal/g0/w1\) died after 0 restart"):
+    # the collector's error, as the run's stop (which names the intact checkpoint and --resume)
+    with pytest.raises(RunStopped, match=r"(?s)worker 1 \(navrl/fatal/g0/w1\) died after 0 restart.*--resume") as info:
         train(cfg)
+    assert isinstance(info.value.__cause__, CollectorWorkerError)
     thread.join(timeout=5)
     assert kill.get("killed")
     state = load_checkpoint(ckpt, kind="training")
