@@ -31,6 +31,9 @@ CORE_KEYS = ("loss_policy", "loss_value", "loss_kl", "rho", "state_value", "impo
              "kl", "value_error", "policy_scale")
 
 
+_PER_SAMPLE = ("rho", "state_value")  # written into the minibatch, not returned
+
+
 def vracer_core(
     forward,
     params: dict[str, Tensor] | None,
@@ -149,11 +152,12 @@ class VRACERLoss(LossModule):
             params, buffers = self.stack.select(runs)
             self._all_runs_seen |= runs is None
         core = self._compiled if self._compiled is not None and self._all_runs_seen else self._eager
-        out = dict(zip(CORE_KEYS, core(forward, params, buffers, *inputs, self.kl_direction), strict=True))
-        tensordict.set(k.importance_weight, out.pop("rho"))
-        tensordict.set(k.state_value, out.pop("state_value"))
+        values = core(forward, params, buffers, *inputs, self.kl_direction)
+        tensordict.set(k.importance_weight, values[3])
+        tensordict.set(k.state_value, values[4])
+        out = {key: value for key, value in zip(CORE_KEYS, values, strict=True) if key not in _PER_SAMPLE}
         out["beta"], out["c_max"] = inputs[5][..., 0], inputs[6][..., 0]  # one value per run
-        return TensorDict(out, batch_size=out["loss_policy"].shape)
+        return TensorDict(out, batch_size=values[0].shape)
 
     @torch.no_grad()
     def state_values(self, observation: Tensor) -> Tensor:

@@ -39,9 +39,13 @@ def sample_distinct(n: int, k: int, generator: torch.Generator | None = None) ->
 
     Draw ``k`` with replacement; while duplicates remain, keep the distinct values and draw as many more as are
     missing.  The result is the set of the first ``k`` distinct values of an i.i.d. uniform stream, which is a
-    uniformly random ``k``-subset.  Expected redraw rounds are ~1 + k^2 / (2n).
+    uniformly random ``k``-subset.  Expected redraw rounds are ~1 + k^2 / (2n).  Equal, draw for draw, to one row of
+    :func:`sample_distinct_rows`; one memory takes this path because ``unique`` on one row is ~14 us faster than the
+    batched sort (measured), on every gradient step.
     """
-    return sample_distinct_rows([n], k, [generator])[0]
+    if k > n:
+        raise ValueError(f"cannot draw {k} distinct steps from {n}")
+    return complete_distinct(torch.randint(n, (k,), generator=generator), n, generator)
 
 
 def sample_distinct_rows(lengths: Sequence[int], k: int, generators: Sequence[torch.Generator | None]) -> Tensor:
