@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from .study import mean_std
@@ -29,7 +29,6 @@ class Ablation:
     reproduce_args: tuple[str, ...] = ()  # extra `recipes/reproduce.py` arguments that make the change
     task: str = "published"
     seeds: int = 5
-    extra: dict = field(default_factory=dict)
 
     def command(self, out: Path) -> list[str]:
         """The `recipes/reproduce.py` arguments of this ablation."""
