@@ -165,42 +165,46 @@ class MultiRunTrainer:
                 run.close()
             raise
         self._runs_to_close = runs
-        nets, streams = [], []
-        for cfg in configs:
-            nets.append(make_network(cfg).module)
-            streams.append(RunRNG(torch.get_rng_state()))
-        torch.set_rng_state(self._outer_rng)
-        # 2. the one loss over the stacked parameters, 3. each run's memory (in the arena) and acting views
-        self.loss = VRACERLoss(nets, kl_direction=cfg0.kl_direction, compile=cfg0.compile)
-        self.stack = stack = self.loss.stack
-        self.arena = arena = MemoryArena(len(configs), compile=cfg0.compile)
-        self.runs: list[_Stacked] = []
-        for k, (run, rng) in enumerate(zip(runs, streams, strict=True)):
-            policy, value, _ = actor_critic_modules(stack.run_view(k))
-            buffer = make_buffer(run.cfg, task, value, stack.normalizer(k), compile=False,
-                                 storage_cls=partial(ArenaEpisodeStorage, arena=arena, run=k))
-            self.runs.append(_Stacked(run, k, rng, buffer, policy))
-        # 4. the stacked learner
-        self.learner = StackedVRACER(self.loss, [r.buffer for r in self.runs], arena, batch_size=cfg0.batch_size,
-                                     lr=cfg0.lr, lr_anneal=cfg0.anneal, names=[c.run_name for c in configs])
+        self.runs: list[_Stacked] = []  # filled below; `close` may run before
+        try:
+            nets, streams = [], []
+            for cfg in configs:
+                nets.append(make_network(cfg).module)
+                streams.append(RunRNG(torch.get_rng_state()))
+            torch.set_rng_state(self._outer_rng)
+            # 2. the one loss over the stacked parameters, 3. each run's memory (in the arena) and acting views
+            self.loss = VRACERLoss(nets, kl_direction=cfg0.kl_direction, compile=cfg0.compile)
+            self.stack = stack = self.loss.stack
+            self.arena = arena = MemoryArena(len(configs), compile=cfg0.compile)
+            for k, (run, rng) in enumerate(zip(runs, streams, strict=True)):
+                policy, value, _ = actor_critic_modules(stack.run_view(k))
+                buffer = make_buffer(run.cfg, task, value, stack.normalizer(k), compile=False,
+                                     storage_cls=partial(ArenaEpisodeStorage, arena=arena, run=k))
+                self.runs.append(_Stacked(run, k, rng, buffer, policy))
+            # 4. the stacked learner
+            self.learner = StackedVRACER(self.loss, [r.buffer for r in self.runs], arena, batch_size=cfg0.batch_size,
+                                         lr=cfg0.lr, lr_anneal=cfg0.anneal, names=[c.run_name for c in configs])
 
-        # resume: everything but the envs' episodes in flight, which restart (as in `train`)
-        for r in self.runs:
-            state = r.run.resume_state()
-            if state is not None:
-                r.summary = r.run.finished_summary()
-                if r.summary is not None:  # finished before: nothing to train, its summary stands
-                    r.finished = True
-                    continue
-                self._load(r, state)
-            r.run.open()
-            with r.rng:  # the collector is built where `train` builds it in the run's RNG stream
-                r.collector = make_collector(r.cfg, r.policy, seed=r.run.collector_seed)
-            r.iterator = iter(r.collector)
-            r.frames0, r.steps0 = r.frames, r.steps_done
-        self.model_steps = 0
-        self.t0 = time.perf_counter()
-        self.timing = {"collect": 0.0, "learn": 0.0, "after_batch": 0.0}  # wall seconds per phase, for the record
+            # resume: everything but the envs' episodes in flight, which restart (as in `train`)
+            for r in self.runs:
+                state = r.run.resume_state()
+                if state is not None:
+                    r.summary = r.run.finished_summary()
+                    if r.summary is not None:  # finished before: nothing to train, its summary stands
+                        r.finished = True
+                        continue
+                    self._load(r, state)
+                r.run.open()
+                with r.rng:  # the collector is built where `train` builds it in the run's RNG stream
+                    r.collector = make_collector(r.cfg, r.policy, seed=r.run.collector_seed)
+                r.iterator = iter(r.collector)
+                r.frames0, r.steps0 = r.frames, r.steps_done
+            self.model_steps = 0
+            self.t0 = time.perf_counter()
+            self.timing = {"collect": 0.0, "learn": 0.0, "after_batch": 0.0}  # wall seconds per phase, for the record
+        except BaseException:  # a run that cannot start (a task mismatch, a bad checkpoint): free every lock
+            self.close()
+            raise
 
     @property
     def live(self) -> list[_Stacked]:
