@@ -41,8 +41,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from envs.navigation import task_preset
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import SwimmerConfig, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.schedule import plan_processes, train_in_processes
 from navrl.experiment.single_run import train
@@ -62,7 +61,7 @@ def base_config(args, **overrides) -> SwimmerConfig:
 # ------------------------------------------------------------------------------------------------ 1. learner
 def single_learner(cfg: SwimmerConfig) -> VRACERTrainer:
     """The learner `train(cfg)` builds (`make_learner`), its memory warmed to N_min."""
-    ac, trainer = make_learner(cfg, task_preset(cfg.task))
+    ac, trainer = make_learner(cfg, task_of(cfg))
     collector = make_collector(cfg, ac.policy, seed=cfg.seed)
     for data in collector:
         if trainer.observe(data):

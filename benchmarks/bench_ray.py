@@ -27,9 +27,9 @@ import time
 
 import torch
 
-from envs.navigation import CylinderNavigationEnv, task_preset
+from envs.navigation import CylinderNavigationEnv
 from navrl.backends.ray_runtime import ray_runtime, require_ray
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import SwimmerConfig, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.vracer.networks import make_actor_critic
 
@@ -66,7 +66,7 @@ def collection_rate(cfg: SwimmerConfig, seconds: float) -> tuple[float, float, i
 
 def learner_rate(cfg: SwimmerConfig, seconds: float) -> float:
     """Gradient steps/s of the recipe's V-RACER step on a memory holding collected episodes."""
-    ac, trainer = make_learner(dataclasses.replace(cfg, seed=0, warmup_frames=4096), task_preset(cfg.task))
+    ac, trainer = make_learner(dataclasses.replace(cfg, seed=0, warmup_frames=4096), task_of(cfg))
     buffer = trainer.buffer
     collector = make_collector(dataclasses.replace(cfg, backend="local", workers=0), ac.policy, seed=0)
     try:

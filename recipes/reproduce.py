@@ -39,8 +39,9 @@ from pathlib import Path
 
 import torch
 
-from envs.navigation import TASKS, CylinderNavigationEnv, task_preset
-from navrl.experiment.config import PAPER, SwimmerConfig
+from envs import FlowField
+from envs.navigation import TASKS, CylinderNavigationEnv, task_name
+from navrl.experiment.config import PAPER, SwimmerConfig, task_of
 from navrl.experiment.export import export_run_outputs
 from navrl.experiment.figures import (
     fig_evaluation_curves,
@@ -89,8 +90,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--naive-episodes", type=int, default=None, help="evaluation episodes of the naive policy "
                                                                     "(default 12500)")
     p.add_argument("--task", choices=tuple(TASKS), default="letter",
-                   help="task preset of every run and evaluation: letter (success within D/12, the default) or "
-                        "published (D/6, the Nature Communications version)")
+                   help="task preset of every run and evaluation: letter (success within D/12, the default), "
+                        "published (D/6, the Nature Communications version) or double_gyre")
+    p.add_argument("--flow", default="", help="the flow instead of the task's own: a name (cylinder_re400, "
+                                              "double_gyre) or a navrl HDF5 dataset (another Reynolds number)")
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     p.add_argument("--quick", action="store_true", help="small budget, every figure, < 15 min on 2 cores")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
@@ -117,7 +120,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         overrides = parse_overrides(args.set)
     except ValueError as err:
         p.error(str(err))
-    args.overrides = {**(PAPER if args.paper else {}), **quick.get("set", {}), **overrides}
+    args.overrides = {**(PAPER if args.paper else {}), **quick.get("set", {}), **overrides,
+                      **({"flow": args.flow} if args.flow else {})}
     if args.seeds < 1 or args.episodes < 1 or args.eval_episodes < 1 or args.naive_episodes < 1:
         p.error("--seeds, --episodes, --eval-episodes and --naive-episodes must be positive")
     if args.processes < 1:
@@ -137,8 +141,9 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"error: {err}") from err
 
     # 1. training: every swimmer x seed, stacked in --processes processes (or one train() per Ray task)
-    task = task_preset(args.task)
-    print(f"task: {args.task} (success within {task.success_radius:.4g} D); {sum(map(len, configs.values()))} "
+    task = task_of(next(iter(configs.values()))[0])
+    print(f"task: {args.task}, flow {task.flow} (success within {task.success_radius:.4g}); "
+          f"{sum(map(len, configs.values()))} "
           f"runs of {args.episodes:,} episodes", flush=True)
     try:
         train_walls = train_study(configs, args.backend, args.ray_address, processes=args.processes)
@@ -153,22 +158,26 @@ def main(argv: list[str] | None = None) -> dict:
     t_eval = time.perf_counter()
 
     # 3. figures: each swimmer's representative run is its median-success seed; the wake path is the velocity
-    #    swimmer's episode that stays longest in the wake, drawn in the frame moving with the vortex street
-    flow = CylinderNavigationEnv(1, sensors="velocity").flow
+    #    swimmer's episode that stays longest in the wake, drawn in the frame moving with the vortex street (a
+    #    cylinder wake only: the double gyre has no street to ride)
+    flow = CylinderNavigationEnv(1, sensors="velocity", config=task).flow
     representative, policies = representative_runs(evals, runs_dir)
-    wake = convection_speed(flow)
-    wake_swimmer = "velocity" if "velocity" in representative else next(iter(representative))
-    wake_path = pick_wake_path(representative[wake_swimmer][0], policies[wake_swimmer][0], wake_swimmer, task)
+    wake = convection_speed(flow) if isinstance(flow, FlowField) and task.cylinder_radius > 0 else None
+    if wake is not None:
+        wake_swimmer = "velocity" if "velocity" in representative else next(iter(representative))
+        wake_path = pick_wake_path(representative[wake_swimmer][0], policies[wake_swimmer][0], wake_swimmer, task)
+    tname = task_name(task)
     figures = {  # each built when it is saved (which closes it): one figure in memory at a time
         "training_curves": lambda: fig_training_curves(records),
-        "success_rates": lambda: fig_success_rates(table),
+        "success_rates": lambda: fig_success_rates(table, tname),
         "trajectories": lambda: fig_trajectories({"naive": (naive, "(naive heading)"), **representative}, flow, task),
         "heading_fields": lambda: fig_heading_fields(policies),
         "wake_frame": lambda: fig_wake_frame(wake_path, flow, task, wake["speed"]),
-        "evaluation_curves": lambda: fig_evaluation_curves(evaluation_curves(configs, runs_dir), table),
+        "evaluation_curves": lambda: fig_evaluation_curves(evaluation_curves(configs, runs_dir), table, tname),
     }
     logger = ResumableTensorboardLogger("study", log_dir=str(runs_dir / "tensorboard"))
-    paths = {name: save_figure(figures[name](), out / "figures" / f"{name}.png", logger, name) for name in FIGURES}
+    paths = {name: save_figure(figures[name](), out / "figures" / f"{name}.png", logger, name) for name in FIGURES
+             if name != "wake_frame" or wake is not None}
     for name, row in table.items():
         logger.log_scalar(f"study/success_{name}", row["success_mean"], step=0)
     logger.experiment.flush()
@@ -183,7 +192,7 @@ def main(argv: list[str] | None = None) -> dict:
     summary = summarize(args, command, configs, task, table=table, runs=run_rows, naive=naive, wake=wake,
                         figures=paths, outputs=outputs, wall_seconds=walls)
     (out / "summary.json").write_text(json.dumps(finite(summary), indent=2, allow_nan=False))
-    write_tables(out, run_rows, table)
+    write_tables(out, run_rows, table, tname)
     print_table(table, summary)
     return summary
 

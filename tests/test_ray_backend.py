@@ -20,12 +20,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs.navigation import task_preset
 from navrl.backends.ray_collectors import CollectorWorkerError, WorkerTag
 from navrl.backends.ray_runtime import RAY_INSTALL_HINT, RayRuntime
 from navrl.backends.ray_sweep import run_on_ray
 from navrl.experiment.checkpoint import load_checkpoint
-from navrl.experiment.config import SwimmerConfig, parse_args
+from navrl.experiment.config import SwimmerConfig, parse_args, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.run import RunStopped
 from navrl.experiment.single_run import train
@@ -147,7 +146,7 @@ def test_two_workers_fill_the_buffer_and_receive_weights(local_ray):
     and each batch after a weight push was acted with the pushed weights (recomputed here from its observations)."""
     cfg = SwimmerConfig(sensors="velocity", lr=1e-3, name="weights", backend="ray", **TINY)
     ac, trainer = make_learner(dataclasses.replace(cfg, memory_size=10**5, batch_size=64, frames_per_gradient_step=4,
-                                                   compile=False), task_preset(cfg.task))
+                                                   compile=False), task_of(cfg))
     buffer = trainer.buffer
     initial = TensorDict.from_module(ac.net).data.clone()
     pushed = {}  # worker -> the driver's weights at the last push to it

@@ -41,6 +41,9 @@ class NavigationConfig:
     #: how arrival is judged: ``"step_end"`` (the letter: the position after each Euler step lies within the success
     #: radius) or ``"segment"`` (the straight segment a step sweeps comes within it: closest approach)
     arrival: str = "step_end"
+    #: the flow the swimmers cross (`envs.navigation.flows.FLOWS`): ``"cylinder_re400"`` (the packaged wake) or
+    #: ``"double_gyre"`` (analytic, built for this task's swim speed); a dataset path given to the env overrides it
+    flow: str = "cylinder_re400"
 
     def __post_init__(self) -> None:
         if self.arrival not in ARRIVAL_RULES:
@@ -49,6 +52,8 @@ class NavigationConfig:
             raise ValueError(f"success_radius must be positive, got {self.success_radius}")
         if self.swim_speed <= 0 or self.dt <= 0:
             raise ValueError("swim_speed and dt must be positive")
+        if self.cylinder_radius < 0:
+            raise ValueError(f"cylinder_radius must be non-negative (0: no cylinder), got {self.cylinder_radius}")
         if self.max_steps < 1:
             raise ValueError("max_steps must be at least 1")
         x0, x1, y0, y1 = self.area
@@ -58,7 +63,7 @@ class NavigationConfig:
             (cx, cy), r = getattr(self, f"{name}_center"), getattr(self, f"{name}_radius")
             if r < 0 or cx - r < x0 or cx + r > x1 or cy - r < y0 or cy + r > y1:
                 raise ValueError(f"the {name} disk must lie inside the navigation area")
-            if (cx * cx + cy * cy) ** 0.5 < r + self.cylinder_radius:
+            if self.cylinder_radius > 0 and (cx * cx + cy * cy) ** 0.5 < r + self.cylinder_radius:
                 raise ValueError(f"the {name} disk overlaps the cylinder")
 
     @property
@@ -69,11 +74,33 @@ class NavigationConfig:
 #: how arrival can be judged (`NavigationConfig.arrival`)
 ARRIVAL_RULES = ("step_end", "segment")
 
-#: the named tasks: the letter's (D/12) and the published version's (D/6); nothing else differs between the texts
-#: for the cylinder task (swim speed, Δt, disks, reward and the network are the same in both)
+#: the double gyre's task (docs/flow.md, "The double gyre"): lengths in L, velocities in U_swim, time in L / U_swim.
+#: The published version gives the disks (diameter L/2 at (3L/2, L/2) and (L/2, L/2)), the random phase and the
+#: L/50 arrival; U_swim, Δt and the time limit are not stated: U_swim = 1 only sets the time unit (the flow is built
+#: for it: A = 2 U_swim / 3, ω = 20π U_swim / 3L); Δt = 0.01 L/U_swim is 30 steps per flow period 0.3 and a step
+#: of half the arrival radius; 300 steps (3 L/U_swim: three straight crossings, 10 flow periods) is the time limit.
+#: The naive heading's success hardly moves with either (docs/flow.md, "The double gyre": measured)
+DOUBLE_GYRE = NavigationConfig(
+    swim_speed=1.0,
+    dt=0.01,
+    start_center=(1.5, 0.5),
+    target_center=(0.5, 0.5),
+    start_radius=0.25,
+    target_radius=0.25,
+    success_radius=1.0 / 50.0,
+    area=(0.0, 2.0, 0.0, 1.0),
+    cylinder_radius=0.0,
+    max_steps=300,
+    flow="double_gyre",
+)
+
+#: the named tasks: the letter's cylinder task (D/12) and the published version's (D/6) — nothing else differs
+#: between the texts for the cylinder task (swim speed, Δt, disks, reward and the network are the same in both) —
+#: and the published version's second flow, the double gyre
 TASKS: dict[str, NavigationConfig] = {
     "letter": NavigationConfig(),
     "published": NavigationConfig(success_radius=1.0 / 6.0),
+    "double_gyre": DOUBLE_GYRE,
 }
 
 

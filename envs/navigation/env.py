@@ -10,25 +10,23 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from ..flow.field import FlowField
 from .config import NavigationConfig, resolve_task
-from .sensors import Sensor, resolve_sensors
+from .flows import Flow, build_flow, channel_scales
+from .sensors import Sensor, resolve_sensors, scaled_noise
 from .swimmers import SwimmerBatch
 
 #: keys written besides "observation" at every reset and step (for evaluation and plots)
 INFO_KEYS = ("position", "target", "time", "step_count", "success", "failure", "trip_time")
 
 
-def load_flow_for(sensors: Sequence[Sensor], flow: FlowField | str | Path | None, device, compile: bool) -> FlowField:
-    """The flow with the channels the dynamics (u, v), the pictures (ω) and the sensors need."""
+def load_flow_for(
+    sensors: Sequence[Sensor], flow: Flow | str | Path | None, device, compile: bool,
+    config: NavigationConfig | None = None,
+) -> Flow:
+    """The flow with the channels the dynamics (u, v), the pictures (ω) and the sensors need: `flow` if given (an
+    object, a flow name or a dataset path), else the one `config` names (`envs.navigation.flows.build_flow`)."""
     channels = ["u", "v", "omega"] + [c for s in sensors for c in s.channels]
-    channels = list(dict.fromkeys(channels))
-    if isinstance(flow, FlowField):
-        missing = [c for c in channels if c not in flow.channels]
-        if missing:
-            raise ValueError(f"the flow lacks channels {missing} needed by the sensors; load it with them")
-        return flow.to(device)
-    return FlowField.load(flow, channels=channels, device=device, compile=compile)
+    return build_flow(config if config is not None else NavigationConfig(), channels, flow, device, compile)
 
 
 class CylinderNavigationEnv(EnvBase):
@@ -47,10 +45,15 @@ class CylinderNavigationEnv(EnvBase):
         num_swimmers: batch size.
         sensors: a registered sensor-set name (flow_blind, vorticity, velocity, velocity_vorticity,
             velocity_gradient, pressure, ...) or a list of `Sensor` objects.
-        flow: a `FlowField`, a dataset path, or None for the packaged Re = 400 wake.
+        flow: a `FlowField` or `AnalyticFlow`, a flow name (`envs.navigation.flows.FLOWS`) or a dataset path; None:
+            the flow the task names (the packaged Re = 400 wake for the cylinder tasks, the double gyre for its task).
         config: task numbers (`NavigationConfig`); keyword overrides of it are accepted too.
-        task: a named task instead of `config`: ``"letter"`` (the default, D/12) or ``"published"`` (D/6).
-        sensor_noise: if given, the std of Gaussian noise on every flow sensor.
+        task: a named task instead of `config`: ``"letter"`` (the default, D/12), ``"published"`` (D/6) or
+            ``"double_gyre"`` (the published version's second flow).
+        sensor_noise: if given, the std of Gaussian noise on every flow sensor (absolute, in the flow's units).
+        relative_noise: if given, σ of Gaussian noise on every flow channel relative to the flow's scale of that
+            channel (`envs.navigation.flows.channel_scales` over the task's area: U∞ for u and v, the RMS
+            vorticity for ω); give one of the two.
         compile_flow: fuse flow sampling with `torch.compile` (default: on for batches ≥ 256).
         seed: seeds the env's generator (starts, targets, phases, sensor noise).
     """
@@ -59,10 +62,11 @@ class CylinderNavigationEnv(EnvBase):
         self,
         num_swimmers: int = 1,
         sensors: str | Sequence[Sensor] = "velocity",
-        flow: FlowField | str | Path | None = None,
+        flow: Flow | str | Path | None = None,
         config: NavigationConfig | None = None,
         task: str | None = None,
         sensor_noise: float | None = None,
+        relative_noise: float | None = None,
         device: torch.device | str = "cpu",
         compile_flow: bool | None = None,
         seed: int | None = None,
@@ -74,7 +78,11 @@ class CylinderNavigationEnv(EnvBase):
         self.sensor_set = sensors if isinstance(sensors, str) else "custom"
         sensor_list = resolve_sensors(sensors, sensor_noise)
         compile_flow = num_swimmers >= 256 if compile_flow is None else compile_flow
-        flow = load_flow_for(sensor_list, flow, self.device, compile_flow)
+        flow = load_flow_for(sensor_list, flow, self.device, compile_flow, config)
+        if relative_noise is not None:
+            if sensor_noise is not None:
+                raise ValueError("give sensor_noise (absolute) or relative_noise (× the flow's scales), not both")
+            sensor_list = scaled_noise(sensor_list, relative_noise, channel_scales(flow, config.area))
         self.swimmers = SwimmerBatch(
             flow, sensor_list, num_swimmers, config, self.device, torch.Generator(device=self.device)
         )

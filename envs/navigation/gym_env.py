@@ -1,8 +1,10 @@
-"""`navrl/CylinderWake-v0`: one swimmer as a `gymnasium.Env`, for Stable-Baselines3 and other gymnasium users.
+"""`navrl/CylinderWake-v0` and `navrl/DoubleGyre-v0`: one swimmer as a `gymnasium.Env`, for Stable-Baselines3 and
+other gymnasium users.
 
     import envs, gymnasium
     env = gymnasium.make("navrl/CylinderWake-v0", sensors="velocity")
     env = gymnasium.make("navrl/CylinderWake-v0", sensors="velocity", task="published")   # success within D/6
+    env = gymnasium.make("navrl/DoubleGyre-v0", sensors="velocity")                       # the double gyre task
 
 The dynamics are the batched env's (`SwimmerBatch` with one swimmer). The heading is a Box(−π, π) action (only
 cos θ and sin θ matter, and SB3 wants bounded actions). The last step's `info["is_success"]` tells the outcome.
@@ -18,27 +20,28 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ..flow.field import FlowField
 from .config import NavigationConfig, resolve_task
+from .flows import Flow, build_flow
 from .sensors import resolve_sensors
 from .swimmers import FAILURE_NAMES, SwimmerBatch
 
 
 @lru_cache(maxsize=8)
-def _shared_flow(path: str | None, channels: tuple[str, ...]) -> FlowField:
-    """One read-only copy of a dataset per process, shared by every gymnasium env (vector envs hold many)."""
-    return FlowField.load(path, channels=channels)
+def _shared_flow(flow: str | None, channels: tuple[str, ...], config: NavigationConfig) -> Flow:
+    """One read-only copy of a flow per process, shared by every gymnasium env (vector envs hold many)."""
+    return build_flow(config, channels, flow)
 
 
 class CylinderWakeEnv(gym.Env):
-    """A single swimmer crossing the Re = 400 cylinder wake (see `CylinderNavigationEnv` for the task)."""
+    """A single swimmer crossing the task's flow: the Re = 400 cylinder wake by default, the double gyre with
+    ``task="double_gyre"`` (`navrl/DoubleGyre-v0`); see `CylinderNavigationEnv` for the task."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(
         self,
         sensors: str = "velocity",
-        flow: str | Path | FlowField | None = None,
+        flow: str | Path | Flow | None = None,
         config: NavigationConfig | None = None,
         task: str | None = None,
         sensor_noise: float | None = None,
@@ -50,8 +53,10 @@ class CylinderWakeEnv(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         sensor_list = resolve_sensors(sensors, sensor_noise)
         channels = tuple(dict.fromkeys(["u", "v", "omega"] + [c for s in sensor_list for c in s.channels]))
-        if not isinstance(flow, FlowField):
-            flow = _shared_flow(None if flow is None else str(flow), channels)
+        if isinstance(flow, str | Path | None):
+            flow = _shared_flow(None if flow is None else str(flow), channels, config)
+        else:
+            flow = build_flow(config, channels, flow)
         self.swimmers = SwimmerBatch(flow, sensor_list, 1, config, "cpu", torch.Generator())
         self.config = config
         self.render_mode = render_mode

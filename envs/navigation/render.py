@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..flow.field import FlowField
 from .config import NavigationConfig
+from .flows import Flow
 
 SUCCESS_COLOR, FAILURE_COLOR = "#1a9641", "#d7191c"
 
@@ -29,17 +29,22 @@ def pyplot():
 
 def draw_flow(
     ax,
-    flow: FlowField,
+    flow: Flow,
     t: float,
     config: NavigationConfig = NavigationConfig(),
     channel: str = "omega",
-    vmax: float = 3.0,
+    vmax: float | None = None,
     alpha: float = 0.85,
 ):
-    """Vorticity (or another channel) at flow time t, the cylinder, the navigation area and the two disks."""
+    """Vorticity (or another channel) at flow time t, the cylinder, the navigation area and the two disks.
+
+    `vmax` (colour range ±vmax) defaults to 3 for a stored wake and to twice the channel's RMS for an analytic
+    flow."""
     from matplotlib.patches import Circle, Rectangle
 
     field = flow.snapshot(channel, t).cpu().numpy()
+    if vmax is None:
+        vmax = 2.0 * flow.rms(channel) if hasattr(flow, "rms") else 3.0
     x0, x1, y0, y1 = flow.bounds
     im = ax.imshow(
         field,
@@ -51,13 +56,15 @@ def draw_flow(
         alpha=alpha,
         interpolation="bilinear",
     )
-    ax.add_patch(Circle((0, 0), config.cylinder_radius, color="0.35", zorder=3))
+    if config.cylinder_radius > 0:
+        ax.add_patch(Circle((0, 0), config.cylinder_radius, color="0.35", zorder=3))
     ax0, ax1, ay0, ay1 = config.area
+    pad = 0.025 * (ay1 - ay0)  # 0.3 D for the cylinder task
     ax.add_patch(Rectangle((ax0, ay0), ax1 - ax0, ay1 - ay0, fill=False, ls="--", lw=0.7, color="0.3"))
     ax.add_patch(Circle(config.start_center, config.start_radius, fill=False, color=FAILURE_COLOR, lw=1.0, ls=":"))
     ax.add_patch(Circle(config.target_center, config.target_radius, fill=False, color=SUCCESS_COLOR, lw=1.0, ls=":"))
-    ax.set_xlim(ax0 - 0.3, ax1 + 0.3)
-    ax.set_ylim(ay0 - 0.3, ay1 + 0.3)
+    ax.set_xlim(ax0 - pad, ax1 + pad)
+    ax.set_ylim(ay0 - pad, ay1 + pad)
     ax.set_aspect("equal")
     ax.set_xlabel("x / D")
     ax.set_ylabel("y / D")
@@ -65,7 +72,7 @@ def draw_flow(
 
 
 def plot_trajectories(
-    flow: FlowField,
+    flow: Flow,
     trajectories: np.ndarray,
     success: np.ndarray,
     targets: np.ndarray | None = None,
@@ -101,7 +108,7 @@ def plot_trajectories(
 
 
 def render_frame(
-    flow: FlowField,
+    flow: Flow,
     t: float,
     path: np.ndarray,
     start: np.ndarray,
@@ -125,7 +132,7 @@ def render_frame(
 
 
 def animate_rollout(
-    flow: FlowField,
+    flow: Flow,
     trajectories: np.ndarray,
     success: np.ndarray,
     targets: np.ndarray,

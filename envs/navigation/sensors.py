@@ -55,7 +55,10 @@ class SensorReading:
 class Sensor:
     """Base class. `read` returns an (n, dim) tensor; `channels` are the flow quantities it needs.
 
-    `noise` is the standard deviation of Gaussian noise the env adds to this sensor's output (0 = exact).
+    `noise` is the standard deviation of Gaussian noise the env adds to this sensor's output (0 = exact): one
+    number for every output, or one per output (`scaled_noise` gives each flow channel its own, relative to the
+    flow's scale of that channel). Each step draws fresh noise for every output, the previous-step readings of
+    ``uses_previous`` sensors included (a sensor that re-reads ω_{n−1}, not one that remembers its noisy reading).
     """
 
     def __init__(
@@ -69,10 +72,8 @@ class Sensor:
     ) -> None:
         if dim < 1:
             raise ValueError("a sensor must produce at least one value")
-        if noise < 0:
-            raise ValueError("sensor noise must be non-negative")
         self.name, self.dim, self.channels = name, dim, tuple(channels)
-        self.uses_previous, self.noise = uses_previous, float(noise)
+        self.uses_previous, self.noise = uses_previous, _check_noise(noise, dim, name)
         self.labels = tuple(labels) if labels is not None else tuple(f"{name}[{i}]" for i in range(dim))
 
     @property
@@ -82,16 +83,32 @@ class Sensor:
     def read(self, reading: SensorReading) -> torch.Tensor:
         raise NotImplementedError
 
-    def with_noise(self, noise: float) -> Sensor:
-        """A copy of this sensor with another noise level."""
+    @property
+    def noisy(self) -> bool:
+        return any(n > 0 for n in self.noise) if isinstance(self.noise, tuple) else self.noise > 0
+
+    def with_noise(self, noise: float | Sequence[float]) -> Sensor:
+        """A copy of this sensor with another noise level (one std, or one per output)."""
         clone = object.__new__(type(self))
         clone.__dict__.update(self.__dict__)
-        clone.noise = float(noise)
+        clone.noise = _check_noise(noise, self.dim, self.name)
         return clone
 
     def __repr__(self) -> str:
-        extra = f", noise={self.noise:g}" if self.noise else ""
+        shown = ", ".join(f"{n:.3g}" for n in self.noise) if isinstance(self.noise, tuple) else f"{self.noise:g}"
+        extra = f", noise={shown}" if self.noisy else ""
         return f"{type(self).__name__}({', '.join(self.labels)}{extra})"
+
+
+def _check_noise(noise: float | Sequence[float], dim: int, name: str) -> float | tuple[float, ...]:
+    if isinstance(noise, int | float):
+        if noise < 0:
+            raise ValueError("sensor noise must be non-negative")
+        return float(noise)
+    values = tuple(float(n) for n in noise)
+    if len(values) != dim or any(n < 0 for n in values):
+        raise ValueError(f"sensor {name!r}: noise needs {dim} non-negative stds (one per output), got {values}")
+    return values
 
 
 class RelativePosition(Sensor):
@@ -138,6 +155,27 @@ def register_sensor_set(name: str, sensors: Sequence[Sensor], overwrite: bool = 
 
 def sensor_set_names() -> list[str]:
     return sorted(_SENSOR_SETS)
+
+
+def scaled_noise(sensors: Sequence[Sensor], sigma: float, scales: dict[str, float]) -> list[Sensor]:
+    """The sensors with Gaussian noise of std σ × the flow's scale of each channel they read (`scales`, e.g.
+    `envs.navigation.flows.channel_scales`: U∞ for u and v, the RMS vorticity for ω); sensors that read no flow
+    (Δx, Δy) stay exact. A flow sensor must give one output per channel (as `FlowProbe` does)."""
+    if sigma < 0:
+        raise ValueError(f"sigma must be non-negative, got {sigma}")
+    out = []
+    for s in sensors:
+        if not s.senses_flow:
+            out.append(s)
+            continue
+        if s.dim != len(s.channels):
+            raise ValueError(f"sensor {s.name!r} gives {s.dim} outputs from {len(s.channels)} channels: give its "
+                             "noise explicitly (Sensor.with_noise) instead of per channel")
+        missing = [c for c in s.channels if c not in scales]
+        if missing:
+            raise KeyError(f"no noise scale for channels {missing}; scales given for {sorted(scales)}")
+        out.append(s.with_noise(tuple(sigma * scales[c] for c in s.channels)))
+    return out
 
 
 def resolve_sensors(sensors: str | Sequence[Sensor], noise: float | None = None) -> list[Sensor]:

@@ -147,7 +147,7 @@ class SwimmerBatch:
             self.target,
             success_radius=cfg.success_radius,
             area=cfg.area,
-            cylinder_radius=cfg.cylinder_radius,
+            cylinder_radius=cfg.cylinder_radius or None,  # 0: no cylinder (the gyre)
             arrival=cfg.arrival,
         )
         success, collision, exited = active & success, active & collision, active & exited
@@ -179,8 +179,9 @@ class SwimmerBatch:
         parts = []
         for s in self.sensors:
             out = s.read(reading)
-            if s.noise > 0:
-                out = out + s.noise * torch.randn(out.shape, generator=self.generator, device=self.device)
+            if s.noisy:
+                std = s.noise if isinstance(s.noise, float) else torch.tensor(s.noise, device=self.device)
+                out = out + std * torch.randn(out.shape, generator=self.generator, device=self.device)
             parts.append(out)
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
 

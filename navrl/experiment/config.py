@@ -11,9 +11,9 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-from envs.navigation import TASKS
+from envs.navigation import TASKS, NavigationConfig, task_preset
 
-__all__ = ["EVAL_SEED", "PAPER", "SwimmerConfig", "parse_args"]
+__all__ = ["EVAL_SEED", "PAPER", "SwimmerConfig", "parse_args", "task_of"]
 
 EVAL_SEED = 20_210_412  # distinct from every training seed; the same as recipes/evaluate.py
 
@@ -29,9 +29,11 @@ class SwimmerConfig:
 
     # what is trained
     sensors: str = field(default="velocity", metadata={"help": "sensor set (see docs/environment.md, sensor sets)"})
-    task: str = field(default="letter", metadata={"help": "task preset: letter (success within D/12) or published "
-                                                          "(the Nature Communications version: D/6)",
+    task: str = field(default="letter", metadata={"help": "task preset: letter (success within D/12), published "
+                                                          "(the Nature Communications version: D/6) or double_gyre",
                                                   "choices": tuple(TASKS)})
+    flow: str = field(default="", metadata={"help": "the flow: a name (cylinder_re400, double_gyre) or a navrl HDF5 "
+                                                      "dataset path; empty: the task's own"})
     episodes: int = field(default=20_000, metadata={"help": "training episodes"})
     seed: int = field(default=0, metadata={"help": "seed of the network, the memory's sampling and the envs"})
     # collection
@@ -88,6 +90,11 @@ class SwimmerConfig:
 
     def net_kwargs(self) -> dict:
         return {"hidden": tuple(self.hidden), "activation": self.activation, "init_scale": self.init_std}
+
+
+def task_of(cfg: SwimmerConfig) -> NavigationConfig:
+    """The task a run trains on: its preset (`--task`) with its flow (`--flow`) if one is given."""
+    return task_preset(cfg.task, flow=cfg.flow) if cfg.flow else task_preset(cfg.task)
 
 
 #: the letter's (paper-era smarties) V-RACER values, one flag away from the defaults: `--paper`

@@ -21,7 +21,7 @@ from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import ActorCritic, ObservationNormalizer, make_actor_critic
 from navrl.vracer.replay import ReFERReplayBuffer
 
-from .config import SwimmerConfig
+from .config import SwimmerConfig, task_of
 
 __all__ = ["check_backend", "finished_episodes", "make_buffer", "make_collector", "make_env", "make_learner",
            "make_network", "observation_dim"]
@@ -65,9 +65,12 @@ def make_learner(cfg: SwimmerConfig, task: NavigationConfig) -> tuple[ActorCriti
     return ac, trainer
 
 
-def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu", task: str = "letter") -> TransformedEnv:
-    """The training env: a swimmer batch of the named task plus TorchRL's RewardSum for the per-episode return."""
-    env = CylinderNavigationEnv(num_swimmers, sensors=sensors, device=device, seed=seed, task=task)
+def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu",
+             task: str | NavigationConfig = "letter") -> TransformedEnv:
+    """The training env: a swimmer batch of the task (a preset's name or its numbers) plus TorchRL's RewardSum for
+    the per-episode return."""
+    kw = {"config": task} if isinstance(task, NavigationConfig) else {"task": task}
+    env = CylinderNavigationEnv(num_swimmers, sensors=sensors, device=device, seed=seed, **kw)
     return TransformedEnv(env, RewardSum())
 
 
@@ -96,20 +99,20 @@ def make_collector(cfg: SwimmerConfig, policy, seed: int):
     if cfg.backend == "ray":
         from navrl.backends.ray_collectors import RayCollectorGroup
 
-        return RayCollectorGroup(partial(make_env, cfg.sensors, cfg.envs_per_worker, task=cfg.task), policy,
+        return RayCollectorGroup(partial(make_env, cfg.sensors, cfg.envs_per_worker, task=task_of(cfg)), policy,
                                  num_workers=cfg.workers, frames_per_batch=cfg.frames_per_batch, seed=seed,
                                  sync=cfg.sync_collector, address=cfg.ray_address or None,
                                  max_restarts=cfg.max_restarts, name=f"navrl/{cfg.run_name}")
     kwargs = dict(frames_per_batch=cfg.frames_per_batch, total_frames=-1, auto_register_policy_transforms=False)
     if cfg.workers == 0:
-        return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed, task=cfg.task), policy, **kwargs)
+        return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed, task=task_of(cfg)), policy, **kwargs)
     cls = MultiSyncCollector if cfg.sync_collector else MultiAsyncCollector
     trainer_pid = os.getpid()
 
     def build(generation: int):
         base = seed + RESTART_SEED_STRIDE * generation
         env_fns = [partial(worker_env, make_env, trainer_pid, cfg.sensors, cfg.envs_per_worker, base + 1000 * (w + 1),
-                           task=cfg.task) for w in range(cfg.workers)]
+                           task=task_of(cfg)) for w in range(cfg.workers)]
         return cls(env_fns, policy, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **kwargs)
 
     return LocalCollectorGroup(build, max_restarts=cfg.max_restarts, name=cfg.run_name)

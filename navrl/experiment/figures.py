@@ -29,15 +29,15 @@ from navrl.planning import cylinder_of, extract_path
 
 from .evaluation import EvaluationResult
 from .monitor import EpisodeRecord
-from .published_results import LABELS, LETTER, PUBLISHED
+from .published_results import LABELS, LETTER, PUBLISHED, letter_for, published_for
 from .wake_analysis import WAKE_BAND
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["fig_evaluation_curves", "fig_heading_fields", "fig_success_rates", "fig_training_curves",
-           "fig_trajectories", "fig_wake_frame", "heading_field", "plot_evaluation", "plot_heading_field",
-           "plot_learning_curves", "plot_training_curve", "read_scalars"]
+__all__ = ["fig_evaluation_curves", "fig_heading_fields", "fig_noise_robustness", "fig_success_rates",
+           "fig_training_curves", "fig_trajectories", "fig_wake_frame", "heading_field", "plot_evaluation",
+           "plot_heading_field", "plot_learning_curves", "plot_training_curve", "read_scalars"]
 
 
 @torch.no_grad()
@@ -165,15 +165,16 @@ def fig_training_curves(records: dict[str, list[tuple[int, torch.Tensor]]]) -> F
 
 
 def fig_evaluation_curves(curves: dict[str, list[tuple[int, list[tuple[int, float]]]]],
-                          final: dict[str, dict]) -> Figure:
+                          final: dict[str, dict], task: str = "published") -> Figure:
     """(f) the periodic deterministic evaluation's success rate against training episodes, every seed, with the
     published mean ± std as a band: is a swimmer still improving at the end of its budget?"""
     plt = pyplot()
     fig, axes = plt.subplots(1, len(curves), figsize=(5.2 * len(curves), 3.6), squeeze=False, sharey=True)
     colors = plt.get_cmap("tab10").colors
     for ax, (swimmer, runs) in zip(axes[0], curves.items(), strict=True):
-        mean, std = PUBLISHED[swimmer]
-        ax.axhspan(mean - std, mean + std, color="#d95f02", alpha=0.15, label=f"published {mean:g} ± {std:g} %")
+        if swimmer in published_for(task):
+            mean, std = published_for(task)[swimmer]
+            ax.axhspan(mean - std, mean + std, color="#d95f02", alpha=0.15, label=f"published {mean:g} ± {std:g} %")
         for i, (seed, points) in enumerate(runs):
             if points:
                 steps, values = zip(*points, strict=True)
@@ -189,24 +190,31 @@ def fig_evaluation_curves(curves: dict[str, list[tuple[int, list[tuple[int, floa
     return fig
 
 
-def fig_success_rates(table: dict[str, dict]) -> Figure:
+def fig_success_rates(table: dict[str, dict], task: str = "published") -> Figure:
     """(b) success rate: ours (mean ± one std over seeds) as bars, the letter's values and the published ones
-    (mean ± std over its 5 trainings) overlaid."""
+    (mean ± std over its 5 trainings) overlaid, where the texts give them for this task."""
     plt = pyplot()
     names = list(table)
+    letter, published = letter_for(task), published_for(task)
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     xs = np.arange(len(names))
     means = [100 * table[n]["success_mean"] for n in names]
     stds = [100 * (table[n]["success_std"] or 0.0) for n in names]
     bars = ax.bar(xs, means, yerr=stds, capsize=5, color="#4a90c2", label="ours (mean ± std over seeds)")
-    ax.plot(xs - 0.12, [LETTER[n][0] for n in names], "D", color="k", ms=6, label="letter")
-    ax.errorbar(xs + 0.12, [PUBLISHED[n][0] for n in names], yerr=[PUBLISHED[n][1] for n in names], fmt="o",
-                color="#d95f02", ms=6, capsize=4, label="published (mean ± std)")
+    lx = [x for x, n in zip(xs, names, strict=True) if n in letter]
+    if lx:
+        ax.plot(np.array(lx) - 0.12, [letter[n][0] for n in names if n in letter], "D", color="k", ms=6,
+                label="letter")
+    px = [x for x, n in zip(xs, names, strict=True) if n in published]
+    if px:
+        ax.errorbar(np.array(px) + 0.12, [published[n][0] for n in names if n in published],
+                    yerr=[published[n][1] for n in names if n in published], fmt="o", color="#d95f02", ms=6,
+                    capsize=4, label="published (mean ± std)")
     for x, n, b in zip(xs, names, bars, strict=True):
         ax.annotate(f"{100 * table[n]['success_mean']:.1f} %", (x, b.get_height()), textcoords="offset points",
                     xytext=(0, 4 + 0.0), ha="center", fontsize=8)
-    ax.set_xticks(xs, [f"{LABELS[n]}\n(published {PUBLISHED[n][0]:g} ± {PUBLISHED[n][1]:g})" for n in names],
-                  fontsize=8)
+    ax.set_xticks(xs, [f"{LABELS[n]}\n(published {published[n][0]:g} ± {published[n][1]:g})" if n in published
+                       else LABELS[n] for n in names], fontsize=8)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     ax.legend(loc="upper left")
@@ -361,5 +369,32 @@ def fig_ablation_curves(panels: list[tuple[dict, dict, dict]]) -> Figure:
         ax.set_ylim(0, 101)
         ax.legend(loc="upper left", fontsize=6)
     axes[0][0].set_ylabel("periodic evaluation success (%)")
+    fig.tight_layout()
+    return fig
+
+
+def fig_noise_robustness(summary: list[dict], title: str = "") -> Figure:
+    """Success against sensor-noise level σ (`navrl.experiment.noise`): per swimmer the 5-seed mean ± std as a line
+    and band, each seed thin; σ on a symlog axis so σ = 0 shows."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    colors = {"flow_blind": "#7570b3", "vorticity": "#e6ab02", "velocity": "#1b9e77"}
+    for i, swimmer in enumerate(dict.fromkeys(r["swimmer"] for r in summary)):
+        rows = sorted((r for r in summary if r["swimmer"] == swimmer), key=lambda r: r["sigma"])
+        sig = np.array([r["sigma"] for r in rows])
+        mean = np.array([r["success_mean_percent"] for r in rows])
+        std = np.array([r["success_std_percent"] or 0.0 for r in rows])
+        c = colors.get(swimmer, plt.get_cmap("tab10").colors[i % 10])
+        for seed_curve in np.array([r["per_seed_percent"] for r in rows]).T:
+            ax.plot(sig, seed_curve, "-", lw=0.6, color=c, alpha=0.5)
+        ax.fill_between(sig, mean - std, mean + std, color=c, alpha=0.18)
+        ax.plot(sig, mean, "o-", lw=1.8, ms=4, color=c,
+                label=f"{LABELS.get(swimmer, swimmer)} ({rows[0]['runs']} seeds)")
+    ax.set_xscale("symlog", linthresh=0.02)
+    ax.set_xlabel("noise σ (× U∞ on u, v; × RMS ω on ω)")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 101)
+    ax.set_title(title or "success against sensor noise", fontsize=9)
+    ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     return fig

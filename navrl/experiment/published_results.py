@@ -7,7 +7,8 @@ run) need not import the study's orchestration.
 
 from __future__ import annotations
 
-__all__ = ["LABELS", "LETTER", "PUBLISHED", "SWIMMERS"]
+__all__ = ["DOUBLE_GYRE_PUBLISHED", "DOUBLE_GYRE_TRANSFER", "LABELS", "LETTER", "PUBLISHED", "SWIMMERS", "letter_for",
+           "published_for"]
 
 #: the swimmers (sensor sets) the letter trains, in its order
 SWIMMERS = ("flow_blind", "vorticity", "velocity")
@@ -18,3 +19,18 @@ LETTER = {"naive": (1.2, "1.2 %"), "flow_blind": (40.0, "nearly 40 %"), "vortici
 PUBLISHED = {"naive": (1.3, 0.4), "flow_blind": (39.4, 5.8), "vorticity": (47.2, 8.7), "velocity": (99.9, 0.1)}
 #: how tables and figures name each policy
 LABELS = {"naive": "naive", "flow_blind": "flow-blind", "vorticity": "vorticity", "velocity": "velocity"}
+#: the published version's double-gyre results (percent, mean ± std over its trainings): the naive heading and a
+#: velocity swimmer trained on the gyre
+DOUBLE_GYRE_PUBLISHED = {"naive": (40.9, 1.1), "velocity": (87.4, 3.1)}
+#: the published version's velocity swimmer trained on the cylinder wake and applied to the gyre unchanged
+DOUBLE_GYRE_TRANSFER = (4.1, 2.0)
+
+
+def published_for(task: str) -> dict[str, tuple[float, float]]:
+    """The published (mean, std) success rates of a task's policies (the cylinder's for any cylinder task)."""
+    return DOUBLE_GYRE_PUBLISHED if task == "double_gyre" else PUBLISHED
+
+
+def letter_for(task: str) -> dict[str, tuple[float, str]]:
+    """The letter's success rates of a task's policies (the letter has no double gyre: empty)."""
+    return {} if task == "double_gyre" else LETTER

@@ -16,12 +16,11 @@ import time
 import torch
 from tqdm import tqdm
 
-from envs.navigation import task_preset
 from navrl.backends.local_collectors import CollectorWorkerError
 from navrl.vracer.learner import NonFiniteError
 
 from .checkpoint import rng_state, set_rng_state
-from .config import SwimmerConfig, parse_args
+from .config import SwimmerConfig, parse_args, task_of
 from .factories import check_backend, make_collector, make_learner
 from .run import Run, RunStopped, summary_text
 
@@ -35,7 +34,7 @@ def train(cfg: SwimmerConfig) -> dict:
     directory in use) raise :class:`~navrl.experiment.run.RunStopped`, whose message names the last good
     checkpoint; `main` prints it as one line."""
     check_backend(cfg)
-    task = task_preset(cfg.task)
+    task = task_of(cfg)
     run = Run(cfg, task)  # locks the directory; refuses one that holds another run
     try:
         return _train(cfg, task, run)

@@ -30,8 +30,7 @@ import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from envs.navigation import task_preset
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import SwimmerConfig, task_of
 from navrl.experiment.factories import make_buffer, make_collector, make_network, observation_dim
 from navrl.experiment.run import Run, RunStopped
 from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
@@ -149,7 +148,7 @@ class MultiRunTrainer:
         self.configs = configs
         cfg0 = configs[0]
         torch.set_num_threads(cfg0.threads)
-        self.task = task = task_preset(cfg0.task)
+        self.task = task = task_of(cfg0)
         self._outer_rng = torch.get_rng_state()
         self.show = any(c.progress for c in configs) if progress is None else progress
         self.position = position

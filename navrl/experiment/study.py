@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_record
+from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name, task_record
 
 from .checkpoint import load_checkpoint
 from .config import EVAL_SEED, SwimmerConfig
@@ -30,7 +30,7 @@ from .evaluation import EvaluationResult, evaluate
 from .export import load_policy, tensorboard_scalars
 from .monitor import ResumableTensorboardLogger
 from .policies import naive_policy
-from .published_results import LABELS, LETTER, PUBLISHED, SWIMMERS
+from .published_results import LABELS, SWIMMERS, letter_for, published_for
 from .schedule import plan_processes, train_in_processes
 
 __all__ = ["evaluate_naive", "evaluate_policy_file", "evaluate_runs", "evaluation_curves", "finite", "make_study_dirs",
@@ -192,12 +192,15 @@ def save_figure(fig, path: Path, logger: ResumableTensorboardLogger, tag: str) -
     return path
 
 
-def versus_published(table: dict[str, dict]) -> dict[str, dict]:
+def versus_published(table: dict[str, dict], task: str = "published") -> dict[str, dict]:
     """Ours minus the published mean, in percentage points and in units of the published std over trainings;
-    `beyond_two_std` flags the differences the README must explain."""
-    out = {}
+    `beyond_two_std` flags the differences the README must explain.  Policies the publication has no number
+    for on this task (`published_for`) are left out."""
+    out, published = {}, published_for(task)
     for name, row in table.items():
-        mean, std = PUBLISHED[name]
+        if name not in published:
+            continue
+        mean, std = published[name]
         diff = 100 * row["success_mean"] - mean
         out[name] = {"difference_points": diff, "difference_in_published_std": diff / std,
                      "beyond_two_std": abs(diff) > 2 * std}
@@ -206,13 +209,15 @@ def versus_published(table: dict[str, dict]) -> dict[str, dict]:
 
 def summarize(args: argparse.Namespace, command: list[str], configs: dict[str, list[SwimmerConfig]],
               task: NavigationConfig, *, table: dict[str, dict], runs: list[dict], naive: EvaluationResult,
-              wake: dict, figures: dict[str, Path], outputs: dict[str, str], wall_seconds: dict) -> dict:
+              wake: dict | None, figures: dict[str, Path], outputs: dict[str, str], wall_seconds: dict) -> dict:
     """Everything the study found, machine-readable (``summary.json``): its settings, where the time went, ours
     beside the letter's and the published success rates, every run, the checks the README states, and the files."""
     out: Path = args.out
     order = [n for n in ("naive", *SWIMMERS) if n in table]
     means = [table[n]["success_mean"] for n in order]
     first = next(iter(configs.values()))
+    name = task_name(task)
+    letter, published = letter_for(name), published_for(name)
     return {
         "study": {"swimmers": list(configs), "seeds": [c.seed for c in first],
                   "training_episodes": args.episodes, "evaluation_episodes_per_run": args.eval_episodes,
@@ -222,9 +227,9 @@ def summarize(args: argparse.Namespace, command: list[str], configs: dict[str, l
                   "config": dataclasses.asdict(first[0]), "command": command,
                   "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
         "wall_seconds": wall_seconds,
-        "letter_percent": {n: {"value": LETTER[n][0], "states": LETTER[n][1]} for n in order},
-        "published_percent": {n: {"mean": PUBLISHED[n][0], "std": PUBLISHED[n][1]} for n in order},
-        "versus_published": versus_published(table),
+        "letter_percent": {n: {"value": letter[n][0], "states": letter[n][1]} for n in order if n in letter},
+        "published_percent": {n: {"mean": published[n][0], "std": published[n][1]} for n in order if n in published},
+        "versus_published": versus_published(table, name),
         "swimmers": table,
         "runs": runs,
         "naive": naive.summary(),
@@ -247,9 +252,9 @@ def finite(obj):
     return obj
 
 
-def write_tables(out: Path, runs: list[dict], table: dict[str, dict]) -> None:
+def write_tables(out: Path, runs: list[dict], table: dict[str, dict], task: str = "published") -> None:
     """``runs.csv`` (one row per run) and ``swimmers.csv`` (mean ± std over seeds beside the letter's and the
-    published values)."""
+    published values of the task, blank where the texts give none)."""
     with open(out / "runs.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["swimmer", "seed", "success_rate", "exit", "collision", "timeout", "trip_time_mean",
@@ -260,33 +265,39 @@ def write_tables(out: Path, runs: list[dict], table: dict[str, dict]) -> None:
                         f"{o['collision']:.5f}", f"{o['timeout']:.5f}",
                         "" if r["trip_time_mean"] is None else f"{r['trip_time_mean']:.3f}",
                         r["training_episodes"], r["transitions"], r["gradient_steps"]])
+    letter, published, gaps = letter_for(task), published_for(task), versus_published(table, task)
     with open(out / "swimmers.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["swimmer", "runs", "evaluation_episodes", "success_mean_percent", "success_std_percent",
                     "letter_percent", "letter_states", "published_mean_percent", "published_std_percent",
                     "difference_in_published_std"])
-        gaps = versus_published(table)
         for name, row in table.items():
             std = row["success_std"]
+            lv, ls = letter.get(name, ("", ""))
+            pm, ps = published.get(name, ("", ""))
+            gap = f"{gaps[name]['difference_in_published_std']:.2f}" if name in gaps else ""
             w.writerow([name, row["runs"], row["episodes"], f"{100 * row['success_mean']:.2f}",
-                        "" if std is None else f"{100 * std:.2f}", LETTER[name][0], LETTER[name][1],
-                        PUBLISHED[name][0], PUBLISHED[name][1], f"{gaps[name]['difference_in_published_std']:.2f}"])
+                        "" if std is None else f"{100 * std:.2f}", lv, ls, pm, ps, gap])
 
 
 def print_table(table: dict[str, dict], summary: dict) -> None:
     """The success table, the checks and the wall times, for the terminal."""
-    print(f"\ntask: {summary['study']['task']['name']}")
+    task = summary["study"]["task"]["name"]
+    letter, published = letter_for(task), published_for(task)
+    print(f"\ntask: {task}")
     print(f"{'swimmer':12s} {'ours (mean ± std over seeds)':>30s} {'letter':>12s} {'published':>13s} {'gap/std':>8s}")
     gaps = summary["versus_published"]
     for name, row in table.items():
         std = "" if row["success_std"] is None else f" ± {100 * row['success_std']:.1f}"
         ours = f"{100 * row['success_mean']:.1f}{std} % ({row['runs']} run{'s' if row['runs'] > 1 else ''})"
-        published = f"{PUBLISHED[name][0]:g} ± {PUBLISHED[name][1]:g} %"
-        print(f"{LABELS[name]:12s} {ours:>30s} {LETTER[name][1]:>12s} {published:>13s} "
-              f"{gaps[name]['difference_in_published_std']:+8.1f}")
+        pub = f"{published[name][0]:g} ± {published[name][1]:g} %" if name in published else "-"
+        gap = f"{gaps[name]['difference_in_published_std']:+8.1f}" if name in gaps else f"{'-':>8s}"
+        print(f"{LABELS[name]:12s} {ours:>30s} {letter.get(name, (0, '-'))[1]:>12s} {pub:>13s} {gap}")
     for check, ok in summary["checks"].items():
         print(f"{check}: {'yes' if ok else 'NO'}")
     w = summary["wall_seconds"]
-    print(f"wake convection speed {summary['wake_convection_speed']['speed']:.3f} U∞; wall time {w['total'] / 60:.1f} "
+    wake = summary["wake_convection_speed"]
+    speed = f"wake convection speed {wake['speed']:.3f} U∞; " if wake else ""
+    print(f"{speed}wall time {w['total'] / 60:.1f} "
           f"min (training {w['training_total'] / 60:.1f}, evaluation {w['evaluation'] / 60:.1f}, figures "
           f"{w['figures'] / 60:.1f})")

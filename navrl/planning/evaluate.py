@@ -24,7 +24,7 @@ from envs.navigation.config import NavigationConfig
 from .oracle import OracleHeading
 from .rollout import HIT_OBSTACLE, LEFT_AREA, RUNNING, euler_rollout, extract_path
 from .time_to_reach import TimeToReach
-from .wake import DEFAULT_TASK, cylinder_of, draw_disk, sample_episodes, solve_wake_target, start_disk_of, wake_grid
+from .wake import DEFAULT_TASK, draw_disk, obstacles_of, sample_episodes, solve_wake_target, start_disk_of, wake_grid
 
 #: the oracle variants scored, as `OracleHeading` keywords; a capture_dt that is not None means "capture on": the
 #: rule looks one env step ahead, so `oracle_for` sets it (and the lookahead's step) to the task's Δt
@@ -73,7 +73,7 @@ def path_times(flow, plans: Sequence[TimeToReach], episodes: dict[str, torch.Ten
         idx = torch.nonzero(episodes["plan"] == k).reshape(-1)
         if idx.numel():
             r = extract_path(p, flow, episodes["start"][idx], episodes["phase"][idx], dt=dt, max_time=p.max_trip,
-                             obstacles=(cylinder_of(config),))
+                             obstacles=obstacles_of(config))
             out[idx] = r["arrival"].cpu()
     return out
 
@@ -150,7 +150,7 @@ def discrete_crosscheck(
     if n_phases >= n_steps:
         raise ValueError("the chain must be longer than the number of start phases")
     t0 = time.perf_counter()
-    dp = solve_discrete(flow, plan.target, wake_grid(plan.grid.dx, config=config), (cylinder_of(config),), t0=0.0,
+    dp = solve_discrete(flow, plan.target, wake_grid(plan.grid.dx, config=config), obstacles_of(config), t0=0.0,
                         dt=config.dt, speed=plan.speed, n_steps=n_steps, progress=progress)
     dp_s = time.perf_counter() - t0
     g = torch.Generator().manual_seed(seed)
@@ -168,7 +168,7 @@ def discrete_crosscheck(
     oracle = oracle_for([plan], flow, oracle_kwargs or VARIANTS["lookahead+capture"], config)
     orc = euler_rollout(oracle.heading, flow, start, tgt, phase, config=config, target_radius=radius)
     t_hj = plan.value(start[:, 0], start[:, 1], phase).double()
-    t_path = extract_path(plan, flow, start, phase, dt=0.02, max_time=plan.max_trip, obstacles=(cylinder_of(config),))
+    t_path = extract_path(plan, flow, start, phase, dt=0.02, max_time=plan.max_trip, obstacles=obstacles_of(config))
     t_path = t_path["arrival"].cpu()
     t_roll, t_orc = roll.trip_time.cpu(), orc.trip_time.cpu()
 

@@ -122,7 +122,7 @@ def euler_rollout(
         steps = steps + active.long()
         success, collision, exited, _ = judge_step(
             x, new, target, success_radius=target_radius, area=area, arrival=config.arrival,
-            cylinder_radius=config.cylinder_radius if obstacles is None else None,
+            cylinder_radius=(config.cylinder_radius or None) if obstacles is None else None,
             blocked=None if obstacles is None else point_blocked(new[:, 0], new[:, 1], obstacles),
         )
         status = torch.where(active, _status(success, collision, exited), status)

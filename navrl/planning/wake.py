@@ -40,6 +40,11 @@ def cylinder_of(config: NavigationConfig = DEFAULT_TASK) -> Disk:
     return Disk(0.0, 0.0, float(config.cylinder_radius))
 
 
+def obstacles_of(config: NavigationConfig = DEFAULT_TASK) -> tuple[Disk, ...]:
+    """The task's obstacles: the cylinder, or none where the task has no cylinder (radius 0: the double gyre)."""
+    return (cylinder_of(config),) if config.cylinder_radius > 0 else ()
+
+
 NAVIGATION_AREA: Area = DEFAULT_TASK.area
 CYLINDER_RADIUS: float = DEFAULT_TASK.cylinder_radius
 TARGET_RADIUS: float = DEFAULT_TASK.success_radius
@@ -112,7 +117,7 @@ def solve_wake_target(
         flow,
         Disk(float(target[0]), float(target[1]), target_radius if target_radius is not None else config.success_radius),
         wake_grid(spacing, config=config),
-        (cylinder_of(config),),
+        obstacles_of(config),
         speed=speed if speed is not None else config.swim_speed,
         n_store=n_store if n_store is not None else int(flow.n_t),
         max_trip=max_trip if max_trip is not None else config.time_limit,

@@ -1,0 +1,115 @@
+"""Robustness to sensor noise: trained swimmers evaluated with Gaussian noise on what they sense of the flow.
+
+At each noise level σ a policy is evaluated on the same common evaluation episodes (starts, targets and phases
+drawn once at σ = 0 with the common seed, then given to every level), its flow sensors reading the true value plus
+N(0, (σ s_c)²) for each channel c, where s_c is the flow's scale of that channel
+(`envs.navigation.flows.channel_scales` over the task's area: U∞ for u and v, the RMS vorticity for ω). Δx, Δy
+stay exact, so a flow-blind swimmer is unaffected by construction: it is evaluated once and its row repeated,
+marked ``noise_free_sensors``.  A curve is called monotone when success never rises by more than its binomial
+standard error between consecutive levels (more noise should not help).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation.flows import channel_scales
+
+from .config import EVAL_SEED
+from .evaluation import evaluate
+from .export import load_policy, task_config
+from .study import mean_std
+
+__all__ = ["NOISE_LEVELS", "monotone", "noise_sweep", "summarize_sweep"]
+
+#: the noise levels σ of the sweep (× each channel's scale)
+NOISE_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.5)
+
+
+def _swimmer_seed(path: Path, payload: dict) -> tuple[str, str]:
+    stem = path.stem
+    seed = stem.rsplit("_seed", 1)[1] if "_seed" in stem else ""
+    return payload["sensors"], seed
+
+
+def noise_sweep(
+    policies: Sequence[str | Path],
+    sigmas: Sequence[float] = NOISE_LEVELS,
+    episodes: int = 12_500,
+    task: NavigationConfig | None = None,
+    seed: int = EVAL_SEED,
+    batch: int = 2500,
+    progress: bool = True,
+) -> list[dict]:
+    """One row per (policy file, σ): swimmer, seed, σ, success rate, the outcome fractions and the noise stds used.
+
+    `task` defaults to each policy's own; the flow is loaded once per policy (its sensors' channels)."""
+    if not policies:
+        raise ValueError("no policy files given")
+    if episodes < 1 or not sigmas or any(s < 0 for s in sigmas):
+        raise ValueError("need episodes >= 1 and non-negative noise levels")
+    rows: list[dict] = []
+    bar = tqdm(total=len(policies) * len(sigmas), desc="noise sweep", unit="point", disable=not progress)
+    for path in map(Path, policies):
+        module, payload = load_policy(path)
+        config = task if task is not None else task_config(payload)
+        swimmer, run_seed = _swimmer_seed(path, payload)
+        env0 = CylinderNavigationEnv(min(batch, episodes), sensors=payload["sensors"], config=config)
+        clean = evaluate(env0, module, episodes, seed=seed, keep_trajectories=0)
+        fixed = {"start": clean.start, "target": clean.target, "start_time": clean.start_time}
+        scales = channel_scales(env0.flow, config.area)
+        senses_flow = any(s.senses_flow for s in env0.sensors)
+        for sigma in sigmas:
+            if sigma == 0 or not senses_flow:
+                res = clean
+            else:
+                env = CylinderNavigationEnv(env0.batch_size[0], sensors=payload["sensors"], config=config,
+                                            flow=env0.flow, relative_noise=sigma)
+                res = evaluate(env, module, episodes, seed=seed, keep_trajectories=0, fixed=fixed)
+            used = {c: sigma * scales[c] for s in env0.sensors for c in s.channels}
+            rows.append({"policy": str(path), "swimmer": swimmer, "seed": run_seed, "sigma": float(sigma),
+                         "episodes": res.episodes, "success_rate": res.success_rate,
+                         "outcomes": res.failure_breakdown(), "noise_std": used,
+                         "noise_free_sensors": not senses_flow})
+            bar.update()
+    bar.close()
+    return rows
+
+
+def monotone(points: Sequence[tuple[float, float]], episodes: int) -> bool:
+    """Success (fractions) against increasing σ never rises by more than one binomial standard error."""
+    pts = sorted(points)
+    for (_, a), (_, b) in zip(pts, pts[1:], strict=False):
+        se = math.sqrt(max(a * (1 - a), 1e-12) / max(episodes, 1))
+        if b > a + se:
+            return False
+    return True
+
+
+def summarize_sweep(rows: Sequence[dict]) -> list[dict]:
+    """Per (swimmer, σ): the mean ± std over seeds of the success (percent), the seeds' values, and whether each
+    seed's curve and the mean curve are monotone."""
+    by: dict[str, dict[float, list[tuple[str, float, int]]]] = {}
+    for r in rows:
+        by.setdefault(r["swimmer"], {}).setdefault(r["sigma"], []).append((r["seed"], r["success_rate"],
+                                                                            r["episodes"]))
+    out = []
+    for swimmer, levels in by.items():
+        seeds = sorted({s for vals in levels.values() for s, _, _ in vals})
+        per_seed = {s: [(sig, v) for sig, vals in levels.items() for ss, v, _ in vals if ss == s] for s in seeds}
+        episodes = min(e for vals in levels.values() for _, _, e in vals)
+        seeds_monotone = all(monotone(p, episodes) for p in per_seed.values())
+        mean_curve = [(sig, sum(v for _, v, _ in vals) / len(vals)) for sig, vals in levels.items()]
+        mean_monotone = monotone(mean_curve, episodes * len(seeds))
+        for sigma in sorted(levels):
+            values = [100 * v for _, v, _ in levels[sigma]]
+            m, s = mean_std(values)
+            out.append({"swimmer": swimmer, "sigma": sigma, "runs": len(values), "success_mean_percent": m,
+                        "success_std_percent": s, "per_seed_percent": values, "mean_curve_monotone": mean_monotone,
+                        "every_seed_monotone": seeds_monotone})
+    return out

@@ -1,0 +1,105 @@
+"""The task independent of the cylinder: flow presets, the analytic double gyre, and the cylinder kept bit for bit."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import gymnasium as gym
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+import envs  # noqa: F401  (registers the gymnasium ids)
+from envs.flow.analytic import ANALYTIC_CHANNELS, DoubleGyre
+from envs.flow.field import FlowFieldError
+from envs.navigation import TASKS, CylinderNavigationEnv, task_preset
+from envs.navigation.flows import build_flow, velocity_scale
+
+from cylinder_episodes import RECORD, all_hashes  # tests/ is on sys.path (pytest prepends it)
+
+
+def test_cylinder_presets_give_the_recorded_episodes_bit_for_bit():
+    """Rollouts (observations, rewards, positions, times, outcomes, resets) of the cylinder presets hash to the
+    record written from the env before the task took its flow as a parameter (commit 63390f3)."""
+    assert all_hashes() == json.loads(RECORD.read_text())
+
+
+def _points(n=4000, length=1.0, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = (torch.rand(n, generator=g, dtype=torch.float64) * 2 * length).requires_grad_()
+    y = (torch.rand(n, generator=g, dtype=torch.float64) * length).requires_grad_()
+    t = torch.rand(n, generator=g, dtype=torch.float64) * 3.0
+    return x, y, t
+
+
+@pytest.mark.parametrize("length", [1.0, 2.5])
+def test_double_gyre_velocity_is_the_stream_function_curl_and_divergence_free(length):
+    gyre = DoubleGyre.for_swimmer(1.3, length=length, channels=ANALYTIC_CHANNELS)
+    x, y, t = _points(length=length)
+    d = gyre.evaluate(x, y, t)
+    # ψ = A sin(π f) sin(π y/L), f = a (x/L)² + b x/L, a = ε sin ωt, b = 1 − 2ε sin ωt: u = −ψ_y, v = ψ_x
+    s = torch.sin(gyre.frequency * t)
+    a, b = gyre.epsilon * s, 1 - 2 * gyre.epsilon * s
+    psi = gyre.amplitude * torch.sin(math.pi * (a * (x / length) ** 2 + b * x / length)) * torch.sin(math.pi * y / length)
+    psi_x, psi_y = torch.autograd.grad(psi.sum(), (x, y))
+    torch.testing.assert_close(d["u"], -psi_y, rtol=0, atol=1e-13)
+    torch.testing.assert_close(d["v"], psi_x, rtol=0, atol=1e-13)
+    u_x, u_y = torch.autograd.grad(d["u"].sum(), (x, y), retain_graph=True)
+    v_x, v_y = torch.autograd.grad(d["v"].sum(), (x, y), retain_graph=True)
+    for name, exact in (("dudx", u_x), ("dudy", u_y), ("dvdx", v_x), ("dvdy", v_y), ("omega", v_x - u_y)):
+        torch.testing.assert_close(d[name], exact, rtol=0, atol=1e-12)
+    assert float((d["dudx"] + d["dvdy"]).detach().abs().max()) < 1e-12  # divergence-free to round-off
+
+
+def test_double_gyre_matches_the_published_numbers_and_its_walls_are_streamlines():
+    gyre = DoubleGyre.for_swimmer(1.0)
+    assert gyre.amplitude == pytest.approx(2 / 3) and gyre.epsilon == 0.3
+    assert gyre.frequency == pytest.approx(20 * math.pi / 3) and gyre.period == pytest.approx(0.3)
+    assert gyre.bounds == (0.0, 2.0, 0.0, 1.0)
+    s = torch.linspace(0, 1, 101, dtype=torch.float64)
+    t = torch.full_like(s, 0.07)
+    for x, y, normal in ((torch.zeros_like(s), s, "u"), (2 + 0 * s, s, "u"), (2 * s, 0 * s, "v"), (2 * s, 1 + 0 * s, "v")):
+        assert float(gyre.evaluate(x, y, t)[normal].abs().max()) < 1e-12
+    # float32 points are evaluated in float32 (the env's state) and agree with float64 to float32 precision
+    x, y, t = (c.detach() for c in _points(256))
+    torch.testing.assert_close(gyre.sample(x.float(), y.float(), t.float()), gyre.sample(x, y, t).float(),
+                               rtol=1e-4, atol=1e-5)
+    assert velocity_scale(gyre) == pytest.approx(math.pi * 2 / 3)
+
+
+def test_gyre_task_env_gymnasium_and_errors():
+    cfg = TASKS["double_gyre"]
+    assert cfg.flow == "double_gyre" and cfg.success_radius == pytest.approx(1 / 50) and cfg.cylinder_radius == 0
+    env = CylinderNavigationEnv(16, sensors="velocity_gradient", task="double_gyre", seed=3)
+    assert isinstance(env.flow, DoubleGyre)
+    check_env_specs(env)
+    td = env.rollout(50, break_when_any_done=False)
+    assert td["next", "observation"].shape == (16, 50, 8) and torch.isfinite(td["next", "observation"]).all()
+    # the observed velocity is the formula at the swimmer (exact, no grid)
+    pos, time = td["next", "position"][:, -1], td["next", "time"][:, -1, 0]
+    exact = env.flow.sample(pos[:, 0], pos[:, 1], time)
+    torch.testing.assert_close(td["next", "observation"][:, -1, 2:4], exact[:, :2])
+    g = gym.make("navrl/DoubleGyre-v0", sensors="vorticity")
+    obs, _ = g.reset(seed=0)
+    assert obs.shape == (4,) and -1.5 <= obs[0] <= -0.5  # Δx from the right gyre to the left one
+    g.step([0.0])
+    with pytest.raises(ValueError, match="unknown flow"):
+        build_flow(cfg, ("u", "v"), "no_such_flow")
+    with pytest.raises(FlowFieldError, match="does not contain"):
+        CylinderNavigationEnv(2, sensors="velocity", flow=DoubleGyre.for_swimmer(1.0), task="letter")
+    with pytest.raises(FlowFieldError, match="no channels"):
+        DoubleGyre.for_swimmer(1.0, channels=("u", "v", "p"))
+
+
+def test_a_dataset_path_is_a_flow_and_the_cylinder_flow_name_loads_the_packaged_wake():
+    from envs.flow.field import default_dataset_path
+
+    by_name = CylinderNavigationEnv(8, sensors="velocity", task="published", seed=1)
+    by_path = CylinderNavigationEnv(8, sensors="velocity", config=task_preset("published", flow=str(default_dataset_path())),
+                                    seed=1)
+    torch.manual_seed(0)
+    a = by_name.rollout(20, break_when_any_done=False)
+    torch.manual_seed(0)
+    b = by_path.rollout(20, break_when_any_done=False)
+    assert torch.equal(a["next", "observation"], b["next", "observation"])
