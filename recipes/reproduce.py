@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> dict:
         "training_curves": lambda: fig_training_curves(records),
         "success_rates": lambda: fig_success_rates(table, tname),
         "trajectories": lambda: fig_trajectories({"naive": (naive, "(naive heading)"), **representative}, flow, task),
-        "heading_fields": lambda: fig_heading_fields(policies),
+        "heading_fields": lambda: fig_heading_fields(policies, task=task),
         "wake_frame": lambda: fig_wake_frame(wake_path, flow, task, wake["speed"]),
         "evaluation_curves": lambda: fig_evaluation_curves(evaluation_curves(configs, runs_dir), table, tname),
     }

@@ -8,6 +8,7 @@ import math
 import gymnasium as gym
 import pytest
 import torch
+from cylinder_episodes import RECORD, all_hashes  # tests/ is on sys.path (pytest prepends it)
 from torchrl.envs.utils import check_env_specs
 
 import envs  # noqa: F401  (registers the gymnasium ids)
@@ -15,8 +16,6 @@ from envs.flow.analytic import ANALYTIC_CHANNELS, DoubleGyre
 from envs.flow.field import FlowFieldError
 from envs.navigation import TASKS, CylinderNavigationEnv, task_preset
 from envs.navigation.flows import build_flow, velocity_scale
-
-from cylinder_episodes import RECORD, all_hashes  # tests/ is on sys.path (pytest prepends it)
 
 
 def test_cylinder_presets_give_the_recorded_episodes_bit_for_bit():
@@ -41,7 +40,8 @@ def test_double_gyre_velocity_is_the_stream_function_curl_and_divergence_free(le
     # ψ = A sin(π f) sin(π y/L), f = a (x/L)² + b x/L, a = ε sin ωt, b = 1 − 2ε sin ωt: u = −ψ_y, v = ψ_x
     s = torch.sin(gyre.frequency * t)
     a, b = gyre.epsilon * s, 1 - 2 * gyre.epsilon * s
-    psi = gyre.amplitude * torch.sin(math.pi * (a * (x / length) ** 2 + b * x / length)) * torch.sin(math.pi * y / length)
+    f = a * (x / length) ** 2 + b * x / length
+    psi = gyre.amplitude * torch.sin(math.pi * f) * torch.sin(math.pi * y / length)
     psi_x, psi_y = torch.autograd.grad(psi.sum(), (x, y))
     torch.testing.assert_close(d["u"], -psi_y, rtol=0, atol=1e-13)
     torch.testing.assert_close(d["v"], psi_x, rtol=0, atol=1e-13)
@@ -59,7 +59,8 @@ def test_double_gyre_matches_the_published_numbers_and_its_walls_are_streamlines
     assert gyre.bounds == (0.0, 2.0, 0.0, 1.0)
     s = torch.linspace(0, 1, 101, dtype=torch.float64)
     t = torch.full_like(s, 0.07)
-    for x, y, normal in ((torch.zeros_like(s), s, "u"), (2 + 0 * s, s, "u"), (2 * s, 0 * s, "v"), (2 * s, 1 + 0 * s, "v")):
+    walls = ((torch.zeros_like(s), s, "u"), (2 + 0 * s, s, "u"), (2 * s, 0 * s, "v"), (2 * s, 1 + 0 * s, "v"))
+    for x, y, normal in walls:
         assert float(gyre.evaluate(x, y, t)[normal].abs().max()) < 1e-12
     # float32 points are evaluated in float32 (the env's state) and agree with float64 to float32 precision
     x, y, t = (c.detach() for c in _points(256))
@@ -96,8 +97,8 @@ def test_a_dataset_path_is_a_flow_and_the_cylinder_flow_name_loads_the_packaged_
     from envs.flow.field import default_dataset_path
 
     by_name = CylinderNavigationEnv(8, sensors="velocity", task="published", seed=1)
-    by_path = CylinderNavigationEnv(8, sensors="velocity", config=task_preset("published", flow=str(default_dataset_path())),
-                                    seed=1)
+    path_task = task_preset("published", flow=str(default_dataset_path()))
+    by_path = CylinderNavigationEnv(8, sensors="velocity", config=path_task, seed=1)
     torch.manual_seed(0)
     a = by_name.rollout(20, break_when_any_done=False)
     torch.manual_seed(0)

@@ -70,6 +70,11 @@ class NavigationConfig:
     def time_limit(self) -> float:
         return self.max_steps * self.dt
 
+    @property
+    def length_unit(self) -> str:
+        """What lengths are measured in, for labels: D (the cylinder's diameter) or L (the gyre's size)."""
+        return "D" if self.cylinder_radius > 0 else "L"
+
 
 #: how arrival can be judged (`NavigationConfig.arrival`)
 ARRIVAL_RULES = ("step_end", "segment")

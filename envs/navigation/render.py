@@ -66,8 +66,8 @@ def draw_flow(
     ax.set_xlim(ax0 - pad, ax1 + pad)
     ax.set_ylim(ay0 - pad, ay1 + pad)
     ax.set_aspect("equal")
-    ax.set_xlabel("x / D")
-    ax.set_ylabel("y / D")
+    ax.set_xlabel(f"x / {config.length_unit}")
+    ax.set_ylabel(f"y / {config.length_unit}")
     return im
 
 

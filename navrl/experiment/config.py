@@ -34,6 +34,9 @@ class SwimmerConfig:
                                                   "choices": tuple(TASKS)})
     flow: str = field(default="", metadata={"help": "the flow: a name (cylinder_re400, double_gyre) or a navrl HDF5 "
                                                       "dataset path; empty: the task's own"})
+    sensor_noise: float = field(default=0.0, metadata={"help": "σ of Gaussian noise on the flow sensors while "
+                                                                 "training, × each channel's scale (U∞ for u, v; RMS "
+                                                                 "ω for ω); evaluations stay noise-free"})
     episodes: int = field(default=20_000, metadata={"help": "training episodes"})
     seed: int = field(default=0, metadata={"help": "seed of the network, the memory's sampling and the envs"})
     # collection

@@ -66,10 +66,12 @@ def make_learner(cfg: SwimmerConfig, task: NavigationConfig) -> tuple[ActorCriti
 
 
 def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu",
-             task: str | NavigationConfig = "letter") -> TransformedEnv:
+             task: str | NavigationConfig = "letter", sensor_noise: float = 0.0) -> TransformedEnv:
     """The training env: a swimmer batch of the task (a preset's name or its numbers) plus TorchRL's RewardSum for
-    the per-episode return."""
+    the per-episode return; `sensor_noise` is σ relative to each flow channel's scale (0: exact sensors)."""
     kw = {"config": task} if isinstance(task, NavigationConfig) else {"task": task}
+    if sensor_noise:
+        kw["relative_noise"] = sensor_noise
     env = CylinderNavigationEnv(num_swimmers, sensors=sensors, device=device, seed=seed, **kw)
     return TransformedEnv(env, RewardSum())
 
@@ -96,23 +98,25 @@ def make_collector(cfg: SwimmerConfig, policy, seed: int):
 
     from navrl.backends.local_collectors import RESTART_SEED_STRIDE, LocalCollectorGroup, worker_env
 
+    env_kw = {"task": task_of(cfg), "sensor_noise": cfg.sensor_noise}
     if cfg.backend == "ray":
         from navrl.backends.ray_collectors import RayCollectorGroup
 
-        return RayCollectorGroup(partial(make_env, cfg.sensors, cfg.envs_per_worker, task=task_of(cfg)), policy,
+        env_fn = partial(make_env, cfg.sensors, cfg.envs_per_worker, **env_kw)
+        return RayCollectorGroup(env_fn, policy,
                                  num_workers=cfg.workers, frames_per_batch=cfg.frames_per_batch, seed=seed,
                                  sync=cfg.sync_collector, address=cfg.ray_address or None,
                                  max_restarts=cfg.max_restarts, name=f"navrl/{cfg.run_name}")
     kwargs = dict(frames_per_batch=cfg.frames_per_batch, total_frames=-1, auto_register_policy_transforms=False)
     if cfg.workers == 0:
-        return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed, task=task_of(cfg)), policy, **kwargs)
+        return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed, **env_kw), policy, **kwargs)
     cls = MultiSyncCollector if cfg.sync_collector else MultiAsyncCollector
     trainer_pid = os.getpid()
 
     def build(generation: int):
         base = seed + RESTART_SEED_STRIDE * generation
         env_fns = [partial(worker_env, make_env, trainer_pid, cfg.sensors, cfg.envs_per_worker, base + 1000 * (w + 1),
-                           task=task_of(cfg)) for w in range(cfg.workers)]
+                           **env_kw) for w in range(cfg.workers)]
         return cls(env_fns, policy, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **kwargs)
 
     return LocalCollectorGroup(build, max_restarts=cfg.max_restarts, name=cfg.run_name)

@@ -57,8 +57,9 @@ def heading_field(
     ny, nx = shape
     env0 = CylinderNavigationEnv(1, sensors=sensors, **(env_kwargs or {}))
     x0, x1, y0, y1 = env0.config.area
-    xs = np.linspace(x0 + 0.25, x1 - 0.25, nx)
-    ys = np.linspace(y0 + 0.25, y1 - 0.25, ny)
+    m = (y1 - y0) / 48  # 0.25 D inside the cylinder task's area
+    xs = np.linspace(x0 + m, x1 - m, nx)
+    ys = np.linspace(y0 + m, y1 - m, ny)
     xx, yy = np.meshgrid(xs, ys)
     pts = torch.tensor(np.column_stack([xx.ravel(), yy.ravel()]), dtype=torch.float32)
     n = pts.shape[0]
@@ -242,13 +243,17 @@ def fig_trajectories(results: dict[str, tuple[EvaluationResult, str]], flow: Flo
 
 
 def fig_heading_fields(policies: dict[str, tuple[TensorDictModuleBase, str]],
-                       target: tuple[float, float] = (5.0, 2.05), t: float = 0.0) -> Figure:
-    """(d) each policy's mean heading over the domain, for one fixed target at one instant."""
+                       target: tuple[float, float] | None = None, t: float = 0.0,
+                       task: NavigationConfig | None = None) -> Figure:
+    """(d) each policy's mean heading over the domain, for one fixed target (default: the centre of the task's
+    target disk) at one instant, on `task` (default: the letter's)."""
     plt = pyplot()
+    task = task if task is not None else NavigationConfig()
+    target = target if target is not None else tuple(task.target_center)
     fig, axes = plt.subplots(1, len(policies), figsize=(6.0 * len(policies), 4.8), squeeze=False)
     for ax, (name, (policy, note)) in zip(axes[0], policies.items(), strict=True):
         plot_heading_field(policy, name, title=f"{LABELS[name]} {note}, target {target}, t = {t:g}",
-                           target=target, t=t, ax=ax)
+                           target=target, t=t, ax=ax, env_kwargs={"config": task})
     fig.tight_layout()
     return fig
 

@@ -1,0 +1,66 @@
+"""Sensor noise relative to each flow channel's scale, and the noise sweep over trained policies."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from envs.navigation import CylinderNavigationEnv
+from envs.navigation.flows import channel_scales
+from envs.navigation.sensors import FlowProbe, RelativePosition, scaled_noise
+from navrl.experiment.export import export_policy
+from navrl.experiment.noise import monotone, noise_sweep, summarize_sweep
+from navrl.vracer.networks import make_actor_critic
+
+
+def test_relative_noise_has_each_channels_std_and_leaves_the_position_exact():
+    env = CylinderNavigationEnv(4096, sensors="velocity_vorticity", task="published", relative_noise=0.2, seed=0)
+    scales = channel_scales(env.flow, env.config.area)
+    assert scales["u"] == scales["v"] == 1.0 and 0.3 < scales["omega"] < 3.0  # U∞; RMS ω over the task's area
+    # the RMS over the area's stored nodes, recomputed independently
+    x, y = env.flow.x_grid(), env.flow.y_grid()
+    x0, x1, y0, y1 = env.config.area
+    inside = env.flow.data[:, (y >= y0) & (y <= y1)][:, :, (x >= x0) & (x <= x1), env.flow.channel_index("omega")]
+    assert scales["omega"] == pytest.approx(float(inside.double().pow(2).mean().sqrt()), rel=1e-9)
+    td = env.reset()
+    exact = torch.cat([td["target"] - td["position"], env.swimmers.samples[:, [0, 1, 2]]], dim=-1)
+    diff = td["observation"] - exact
+    assert diff[:, :2].abs().max() == 0
+    for col, c in ((2, "u"), (3, "v"), (4, "omega")):
+        assert diff[:, col].std().item() == pytest.approx(0.2 * scales[c], rel=0.06)
+    with pytest.raises(ValueError, match="not both"):
+        CylinderNavigationEnv(2, sensors="velocity", sensor_noise=0.1, relative_noise=0.1)
+
+
+def test_scaled_noise_rules():
+    sensors = scaled_noise([RelativePosition(), FlowProbe(("u", "omega"))], 0.1, {"u": 2.0, "omega": 5.0})
+    assert sensors[0].noise == 0.0 and sensors[1].noise == pytest.approx((0.2, 0.5))
+    with pytest.raises(KeyError, match="no noise scale"):
+        scaled_noise([FlowProbe(("p",))], 0.1, {"u": 1.0})
+    with pytest.raises(ValueError, match="non-negative"):
+        scaled_noise([FlowProbe(("u",))], -1.0, {"u": 1.0})
+    with pytest.raises(ValueError, match="one per output"):
+        FlowProbe(("u", "v")).with_noise((0.1,))
+
+
+def test_monotone_allows_binomial_wobble_only():
+    assert monotone([(0.0, 0.9), (0.1, 0.8), (0.2, 0.801)], episodes=10_000)
+    assert not monotone([(0.0, 0.5), (0.1, 0.6)], episodes=10_000)
+
+
+def test_noise_sweep_same_episodes_every_level(tmp_path):
+    torch.manual_seed(0)
+    paths = []
+    for sensors, obs_dim in (("velocity", 4), ("flow_blind", 2)):
+        ac = make_actor_critic(obs_dim, 1)
+        env = CylinderNavigationEnv(1, sensors=sensors, task="published")
+        paths.append(export_policy(tmp_path / f"{sensors}_seed3.pt", ac.net, {},
+                                   sensors, env.config))
+    rows = noise_sweep(paths, (0.0, 0.5), episodes=64, batch=32, progress=False)
+    assert [(r["swimmer"], r["seed"], r["sigma"]) for r in rows] == [
+        ("velocity", "3", 0.0), ("velocity", "3", 0.5), ("flow_blind", "3", 0.0), ("flow_blind", "3", 0.5)]
+    assert rows[1]["noise_std"] == {"u": 0.5, "v": 0.5} and rows[2]["noise_free_sensors"]
+    assert rows[2]["success_rate"] == rows[3]["success_rate"]
+    summary = summarize_sweep(rows)
+    assert {(s["swimmer"], s["sigma"]) for s in summary} == {("velocity", 0.0), ("velocity", 0.5),
+                                                              ("flow_blind", 0.0), ("flow_blind", 0.5)}
