@@ -156,3 +156,20 @@ def test_coarse_re100_sheds_at_the_right_strouhal_number(tmp_path):
     assert a["lift_ptp_spread"] < 0.01
     assert flow.n_t == 8 and flow.period == pytest.approx(a["shedding_period"])
     assert not run.checkpoint.exists()  # removed once the dataset is written
+
+
+def test_acceptance_ranges_follow_the_reynolds_number():
+    """The force ranges move with Re (the issue's Re = 200 wake, C_l 0.72, was failed against Re = 400's range);
+    outside the references' Re the forces are reported, not judged; St is always judged against Henderson's fit."""
+    from envs.flow.cfd.validate import check, force_reference
+
+    assert force_reference(400) == (1.40, 1.10) and force_reference(100) == (1.33, 0.33)
+    assert force_reference(1000) is None and force_reference(50) is None
+    rows = {r[0]: r for r in check({"re": 200, "strouhal": 0.2025, "cd_mean": 1.41, "cl_amplitude": 0.72})}
+    assert rows["C_l amplitude"][-1] is True and rows["mean C_d"][-1] is True
+    assert rows["St"][-1] is False  # +3.4 % from Henderson's 0.1958: outside 3 %
+    at_400 = {r[0]: r for r in check({"re": 400, "cd_mean": 1.55, "cl_amplitude": 1.13})}
+    assert at_400["mean C_d"][2:4] == pytest.approx((1.302, 1.694)) and at_400["C_l amplitude"][-1] is True
+    assert check({"re": 200, "cl_amplitude": 1.13})[0][-1] is False  # Re = 400's lift is too strong at Re = 200
+    far = {r[0]: r for r in check({"re": 1000, "strouhal": 0.24, "cd_mean": 1.5})}
+    assert far["mean C_d"][-1] is None and far["St"][-1] is True

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -21,11 +22,40 @@ import torch
 from ..field import FlowField
 from .solver import strouhal_reference
 
-# acceptance ranges at Re = 400 (see docs/flow.md)
+#: approximate 2-D mean drag and lift amplitude of a cylinder, Re -> (C_d, C_l amplitude) (docs/flow.md, "Validation");
+#: between the listed Re the reference is interpolated linearly in log Re, outside them there is none
+FORCE_REFERENCE = {100.0: (1.33, 0.33), 200.0: (1.33, 0.70), 400.0: (1.40, 1.10)}
+#: accepted C_d and C_l as fractions of the reference: C_d may sit high (staircase walls bias it up 5–10 % at 16–32
+#: cells per D), C_l ±18 % (blockage and Mach number move it); at Re = 400 these are [1.30, 1.69] and [0.90, 1.30]
+CD_RANGE, CL_RANGE = (0.93, 1.21), (0.82, 1.18)
+
+
+def force_reference(re: float) -> tuple[float, float] | None:
+    """(C_d, C_l amplitude) 2-D reference at `re` (`FORCE_REFERENCE`, log-linear between its points), or None
+    outside [100, 400], where this project has no reference to judge the forces by."""
+    points = sorted(FORCE_REFERENCE)
+    if not points[0] <= re <= points[-1]:
+        return None
+    for lo, hi in zip(points, points[1:], strict=False):
+        if lo <= re <= hi:
+            w = (math.log(re) - math.log(lo)) / (math.log(hi) - math.log(lo))
+            return tuple((1 - w) * a + w * b for a, b in zip(FORCE_REFERENCE[lo], FORCE_REFERENCE[hi], strict=True))
+    return FORCE_REFERENCE[points[-1]]
+
+
+def _force_bound(index: int, fraction: float):
+    def bound(attrs: dict) -> float | None:
+        ref = force_reference(float(attrs["re"]))
+        return None if ref is None else fraction * ref[index]
+
+    return bound
+
+
+# acceptance ranges (see docs/flow.md): St within 3 % of Henderson's 2-D fit, the forces around their Re's reference
 CHECKS = {
     "strouhal": ("St", lambda a: 0.97 * strouhal_reference(a["re"]), lambda a: 1.03 * strouhal_reference(a["re"])),
-    "cd_mean": ("mean C_d", lambda a: 1.3, lambda a: 1.7),
-    "cl_amplitude": ("C_l amplitude", lambda a: 0.9, lambda a: 1.3),
+    "cd_mean": ("mean C_d", _force_bound(0, CD_RANGE[0]), _force_bound(0, CD_RANGE[1])),
+    "cl_amplitude": ("C_l amplitude", _force_bound(1, CL_RANGE[0]), _force_bound(1, CL_RANGE[1])),
     "lift_ptp_spread": ("lift peak-to-peak spread", lambda a: 0.0, lambda a: 0.01),
     "blockage": ("blockage", lambda a: 0.0, lambda a: 0.065),
     "periodicity_error": ("raw periodicity error", lambda a: 0.0, lambda a: 0.01),
@@ -47,12 +77,14 @@ def divergence_stats(flow: FlowField) -> dict[str, float]:
     return {"divergence_rms": rms_div, "vorticity_rms": rms_w, "divergence_relative": rms_div / rms_w}
 
 
-def check(attrs: dict) -> list[tuple[str, float, float, float, bool]]:
+def check(attrs: dict) -> list[tuple[str, float, float | None, float | None, bool | None]]:
+    """(label, value, low, high, passed) per check the dataset has a value for; low, high and passed are None where
+    there is no reference at this Re (the value is reported, not judged)."""
     rows = []
     for key, (label, lo, hi) in CHECKS.items():
         if key in attrs:
             value, a, b = float(attrs[key]), lo(attrs), hi(attrs)
-            rows.append((label, value, a, b, a <= value <= b))
+            rows.append((label, value, a, b, None if a is None else a <= value <= b))
     return rows
 
 
@@ -133,7 +165,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"solver: {res.get('solver')}, {res.get('diameter_cells')} cells/D, u_lattice {res.get('u_lattice')}")
         print(f"{'quantity':28s} {'value':>10s}   accepted range")
         for label, value, lo, hi, ok in rows:
-            print(f"{label:28s} {value:10.4f}   [{lo:.4f}, {hi:.4f}]  {'ok' if ok else 'FAIL'}")
+            if ok is None:
+                print(f"{label:28s} {value:10.4f}   (no 2-D reference at Re = {res['re']:g}: not judged)")
+            else:
+                print(f"{label:28s} {value:10.4f}   [{lo:.4f}, {hi:.4f}]  {'ok' if ok else 'FAIL'}")
         print(f"{'St reference (Henderson)':28s} {strouhal_reference(res['re']):10.4f}")
         print(f"{'periodicity vs fluctuation':28s} {res.get('periodicity_error_fluctuation', float('nan')):10.4f}")
         print(f"{'divergence rms / ω rms':28s} {res['divergence_relative']:10.4f}")
@@ -143,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                 if f"{k}_change" in comparison:
                     print(f"  {k:12s} change {comparison[f'{k}_change']:+.2%}")
         print(f"figure: {args.figure}")
-    return 0 if all(r[-1] for r in rows) else 1
+    return 0 if all(r[-1] is not False for r in rows) else 1
 
 
 if __name__ == "__main__":
