@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="evaluation seed (default %(default)s)")
     p.add_argument("--task", choices=tuple(TASKS), default=None,
                    help="task preset (default: the policy's own task; letter for --policy naive)")
+    p.add_argument("--flow", default=None, help="evaluate in another flow: a name (cylinder_re400, double_gyre) or a "
+                                                "navrl HDF5 dataset, e.g. a wake at another Re (default: the task's)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--json", type=Path, default=None, help="write the summary here")
     p.add_argument("--png", type=Path, default=None, help="write a trajectories figure here")
@@ -54,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     batch = min(args.batch, args.episodes)
     if args.policy == "naive":
         policy, name = naive_policy(), "naive"
-        env = CylinderNavigationEnv(batch, sensors=args.sensors, device=args.device, task=args.task or "letter")
+        env = CylinderNavigationEnv(batch, sensors=args.sensors, device=args.device, task=args.task or "letter",
+                                    flow=args.flow)
     else:
         if not args.checkpoint:
             p.error("give a CHECKPOINT, or --policy naive")
@@ -64,15 +67,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         name = f"{payload['sensors']} ({args.checkpoint})"
-        env = env_for(payload, batch, device=args.device, task=args.task)
+        env = env_for(payload, batch, device=args.device, task=args.task, flow=args.flow)
 
     start = time.perf_counter()
     result = evaluate(env, policy, args.episodes, seed=args.seed, progress=True)
     wall = time.perf_counter() - start
-    summary = {"policy": name, "task": task_record(env.config), "wall_seconds": wall, **result.summary()}
+    summary = {"policy": name, "task": task_record(env.config), "flow": args.flow or env.config.flow,
+               "wall_seconds": wall, **result.summary()}
 
     print(f"policy: {name}")
-    print(f"task: {summary['task']['name']} (success within {env.config.success_radius:.4g} D)")
+    print(f"task: {summary['task']['name']} (success within {env.config.success_radius:.4g} "
+          f"{env.config.length_unit}), flow {args.flow or env.config.flow}")
     print(f"episodes: {result.episodes} (seed {args.seed}), {wall:.1f} s")
     print(f"success rate: {result.success_rate:.2%}")
     for k, v in result.failure_breakdown().items():

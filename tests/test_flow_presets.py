@@ -104,3 +104,51 @@ def test_a_dataset_path_is_a_flow_and_the_cylinder_flow_name_loads_the_packaged_
     torch.manual_seed(0)
     b = by_path.rollout(20, break_when_any_done=False)
     assert torch.equal(a["next", "observation"], b["next", "observation"])
+
+
+def test_a_flow_mixture_puts_each_episode_in_one_member():
+    """Two uniform streams (u = +0.2 with period 2, u = −0.2 with period 5): each swimmer senses and is carried by
+    the member drawn at its reset, its phase drawn over that member's period, and members are drawn evenly."""
+    from envs.flow.field import FlowField
+    from envs.flow.mixture import FlowMixture
+
+    def stream(u0, period):
+        return FlowField.from_function(lambda x, y, t: {"u": u0 + 0 * x, "v": 0 * x, "omega": 0 * x},
+                                       (-3.0, 15.0), (-7.0, 7.0), (15, 19), period, 8)
+
+    mix = FlowMixture([stream(0.2, 2.0), stream(-0.2, 5.0)], ["east", "west"])
+    env = CylinderNavigationEnv(512, sensors="velocity", task="published", flow=mix, seed=0)
+    td = env.reset()
+    which = env.swimmers.which
+    assert 200 < int(which.sum()) < 312  # about half in each member
+    torch.testing.assert_close(td["observation"][:, 2], torch.where(which == 0, 0.2, -0.2))
+    t0 = td["time"].reshape(-1)
+    assert float(t0[which == 0].max()) < 2.0 and float(t0[which == 1].max()) > 2.5
+    before = td["position"].clone()
+    td["action"] = torch.full((512, 1), math.pi / 2)  # swim north: x moves only with the stream
+    nxt = env.step(td)["next"]
+    moved = nxt["position"][:, 0] - before[:, 0]
+    torch.testing.assert_close(moved, torch.where(which == 0, 0.2, -0.2) * env.config.dt, atol=1e-5, rtol=0)
+    with pytest.raises(TypeError, match="which="):
+        mix.sample(torch.zeros(2), torch.zeros(2), torch.zeros(2))
+    with pytest.raises(FlowFieldError, match="at least two"):
+        FlowMixture([stream(0.2, 2.0)])
+
+
+def test_comma_joined_datasets_build_a_mixture(tmp_path):
+    import numpy as np
+
+    from envs.flow.field import write_dataset
+    from envs.flow.mixture import FlowMixture
+
+    paths = []
+    for i, (u0, period) in enumerate(((0.2, 2.0), (-0.2, 5.0))):
+        shape = (4, 29, 37)  # n_t, ny, nx on x ∈ [-3, 15], y ∈ [-7, 7] at spacing 0.5
+        fields = {"u": np.full(shape, u0), "v": np.zeros(shape), "omega": np.zeros(shape), "p": np.zeros(shape)}
+        paths.append(write_dataset(tmp_path / f"s{i}.h5", fields, -3.0, -7.0, 0.5, 0.5, period / 4,
+                                   {"re": 100.0 * (i + 1), "shedding_period": period}))
+    task = task_preset("published", flow=f"{paths[0]},{paths[1]}")
+    env = CylinderNavigationEnv(64, sensors="velocity", config=task, seed=0)
+    assert isinstance(env.flow, FlowMixture) and env.flow.members == 2
+    obs = env.reset()["observation"][:, 2]
+    assert {round(v, 3) for v in obs.tolist()} == {0.2, -0.2}  # float16 storage: 0.2 to 3 decimals

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ..flow.field import FlowField
+from ..flow.mixture import FlowMixture
 from .config import NavigationConfig
 from .dynamics import COLLISION, EXIT, FAILURE_NAMES, NONE, TIMEOUT, euler_step, flow_time, judge_step, sample_disk
 from .sensors import Sensor, SensorReading
@@ -28,7 +28,7 @@ class SwimmerBatch:
 
     def __init__(
         self,
-        flow: FlowField,
+        flow,
         sensors: Sequence[Sensor],
         n: int,
         config: NavigationConfig = NavigationConfig(),
@@ -52,6 +52,8 @@ class SwimmerBatch:
         self.obs_dim = sum(s.dim for s in self.sensors)
         self.labels = [lab for s in self.sensors for lab in s.labels]
         self.phase_period = self.flow.shedding_period
+        #: a `FlowMixture`: each swimmer's member flow, drawn at reset (None for one flow)
+        self.which = torch.zeros(n, dtype=torch.int64, device=self.device) if isinstance(flow, FlowMixture) else None
 
         z = lambda *shape, dtype=torch.float32: torch.zeros(*shape, device=self.device, dtype=dtype)  # noqa: E731
         self.position = z(n, 2)
@@ -100,8 +102,13 @@ class SwimmerBatch:
             return
         draw_start = sample_disk(k, cfg.start_center, cfg.start_radius, self.generator, self.device)
         draw_target = sample_disk(k, cfg.target_center, cfg.target_radius, self.generator, self.device)
+        period = self.phase_period
+        if self.which is not None:  # a mixture: each episode's member, and its phase over that member's period
+            members = torch.randint(self.flow.members, (k,), generator=self.generator, device=self.device)
+            self.which = self.which.index_put((idx,), members)
+            period = self.flow.periods[members]
         if cfg.random_phase:
-            draw_t0 = torch.rand(k, generator=self.generator, device=self.device) * self.phase_period
+            draw_t0 = torch.rand(k, generator=self.generator, device=self.device) * period
         else:
             draw_t0 = torch.zeros(k, device=self.device)
         start = draw_start if start is None else start.to(self.device, torch.float32).reshape(k, 2)
@@ -121,9 +128,16 @@ class SwimmerBatch:
         self.truncated = put(self.truncated, false)
         self.success = put(self.success, false)
         self.failure = put(self.failure, torch.full_like(idx, NONE))
-        self.samples = put(self.samples, self.flow.sample(start[:, 0], start[:, 1], t0))
+        self.samples = put(self.samples, self._sample(start[:, 0], start[:, 1], t0, idx))
         if self.previous_samples is not None:
-            self.previous_samples = put(self.previous_samples, self.flow.sample(start[:, 0], start[:, 1], t0 - cfg.dt))
+            self.previous_samples = put(self.previous_samples, self._sample(start[:, 0], start[:, 1], t0 - cfg.dt, idx))
+
+    def _sample(self, x: torch.Tensor, y: torch.Tensor, t: torch.Tensor, rows: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """The flow at the points of swimmers `rows` (all when None), each in its own member flow of a mixture."""
+        if self.which is None:
+            return self.flow.sample(x, y, t)
+        return self.flow.sample(x, y, t, which=self.which if rows is None else self.which[rows])
 
     # ------------------------------------------------------------------ dynamics
     def step(self, heading: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -139,7 +153,7 @@ class SwimmerBatch:
         moved = euler_step(self.position, heading, u, v, cfg.dt, cfg.swim_speed)
         new_pos = torch.where(active.unsqueeze(-1), moved, self.position)
         steps = self.steps + active.to(torch.int64)
-        new_samples = self.flow.sample(new_pos[:, 0], new_pos[:, 1], flow_time(self.t0, steps, cfg.dt))
+        new_samples = self._sample(new_pos[:, 0], new_pos[:, 1], flow_time(self.t0, steps, cfg.dt))
 
         success, collision, exited, dist = judge_step(
             self.position,
@@ -204,6 +218,8 @@ class SwimmerBatch:
         state = {k: getattr(self, k).clone() for k in names}
         if self.previous_samples is not None:
             state["previous_samples"] = self.previous_samples.clone()
+        if self.which is not None:
+            state["which"] = self.which.clone()
         state["generator"] = self.generator.get_state()
         return state
 
