@@ -30,6 +30,7 @@ from navrl.experiment.export import env_for, load_policy
 from navrl.experiment.figures import fig_rl_vs_optimal
 from navrl.planning import oracle_policy, sample_episodes
 from navrl.planning.evaluate import solve_targets, t_opt
+from navrl.planning.wake import default_spacing
 
 COMPARE_SEED = 5_150_000
 
@@ -48,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=500, help="episodes in all (≥ 500 for docs/planner.md)")
     ap.add_argument("--targets", type=int, default=10, help="targets drawn from the target disk, one solve each")
     ap.add_argument("--seed", type=int, default=COMPARE_SEED, help="episode seed")
-    ap.add_argument("--spacing", type=float, default=1 / 16, help="planner grid spacing in D")
+    ap.add_argument("--spacing", type=float, default=None,
+                    help="planner grid spacing (default: the task's: 1/16 D on the wake, L/192 on the gyre)")
     ap.add_argument("--cache", type=Path, default=Path("runs/planner_cache"), help="keep solves here between runs")
     ap.add_argument("--out", type=Path, default=Path("results/optimal"), help="JSON and figure go here")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
@@ -69,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     flow = env.flow
     eps = sample_episodes(args.targets, per_target, flow.shedding_period, args.seed, config=task)
     start = time.perf_counter()
-    plans = solve_targets(flow, eps["targets"], args.cache, config=task, spacing=args.spacing)
+    plans = solve_targets(flow, eps["targets"], args.cache, config=task, spacing=args.spacing or default_spacing(task))
     solve_s = time.perf_counter() - start
     topt = t_opt(plans, eps)
     finite = torch.isfinite(topt)
@@ -91,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         "rl_over_t_opt": quantiles(rl.trip_time[both] / topt[both]),
         "oracle_over_t_opt": quantiles(oracle.trip_time[both] / topt[both]),
         "rl_over_oracle": quantiles(rl.trip_time[both] / oracle.trip_time[both]),
-        "dynamics": "T_opt: continuous time (HJ solve); RL and oracle: the env's Euler steps, Δt = 0.3",
+        "dynamics": f"T_opt: continuous time (HJ solve); RL and oracle: the env's Euler steps, Δt = {task.dt:g}",
     }
     print(f"policy {payload['sensors']} ({args.checkpoint}); {n} episodes over {args.targets} targets "
           f"({res['finite_t_opt']} with finite T_opt); planner solves {solve_s:.0f} s")

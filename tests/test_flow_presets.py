@@ -152,3 +152,27 @@ def test_comma_joined_datasets_build_a_mixture(tmp_path):
     assert isinstance(env.flow, FlowMixture) and env.flow.members == 2
     obs = env.reset()["observation"][:, 2]
     assert {round(v, 3) for v in obs.tolist()} == {0.2, -0.2}  # float16 storage: 0.2 to 3 decimals
+
+
+def test_planner_on_the_analytic_gyre():
+    """The planner takes the gyre (a velocity callable with a period) and its task: every start is reachable, T is
+    at least the distance over the fastest possible speed, and its oracle arrives through the env's Euler steps."""
+    from navrl.experiment.evaluation import evaluate
+    from navrl.planning import oracle_policy, sample_episodes
+    from navrl.planning.evaluate import solve_targets, t_opt
+
+    task = task_preset("double_gyre")
+    gyre = build_flow(task, ("u", "v"))
+    eps = sample_episodes(1, 24, gyre.period, seed=3, config=task)
+    plans = solve_targets(gyre, eps["targets"], config=task, spacing=1 / 32, compile=False, progress=False)
+    topt = t_opt(plans, eps)
+    assert torch.isfinite(topt).all()
+    fastest = task.swim_speed + math.pi * gyre.amplitude * (1 + 2 * gyre.epsilon)  # |u_swim| + max |u_flow|
+    lower = ((eps["start"] - eps["target"]).norm(dim=-1) - task.success_radius) / fastest
+    assert (topt >= lower - 1e-9).all()
+    oracle = oracle_policy(plans, gyre, dt=task.dt, capture_dt=task.dt)
+    env = CylinderNavigationEnv(24, sensors="velocity", config=task)
+    fixed = {"start": eps["start"], "target": eps["target"], "start_time": eps["phase"]}
+    res = evaluate(env, oracle, 24, seed=0, fixed=fixed)
+    assert res.success_rate > 0.9
+    assert float((res.trip_time[res.success] / topt[res.success]).median()) < 1.15

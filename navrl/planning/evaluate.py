@@ -24,7 +24,16 @@ from envs.navigation.config import NavigationConfig
 from .oracle import OracleHeading
 from .rollout import HIT_OBSTACLE, LEFT_AREA, RUNNING, euler_rollout, extract_path
 from .time_to_reach import TimeToReach
-from .wake import DEFAULT_TASK, draw_disk, obstacles_of, sample_episodes, solve_wake_target, start_disk_of, wake_grid
+from .wake import (
+    DEFAULT_TASK,
+    default_spacing,
+    draw_disk,
+    obstacles_of,
+    sample_episodes,
+    solve_wake_target,
+    start_disk_of,
+    wake_grid,
+)
 
 #: the oracle variants scored, as `OracleHeading` keywords; a capture_dt that is not None means "capture on": the
 #: rule looks one env step ahead, so `oracle_for` sets it (and the lookahead's step) to the task's Δt
@@ -61,13 +70,15 @@ def _quantiles(x: torch.Tensor) -> dict[str, float]:
     return {"p10": float(q[0]), "median": float(q[1]), "p90": float(q[2])}
 
 
-def path_times(flow, plans: Sequence[TimeToReach], episodes: dict[str, torch.Tensor], dt: float = 0.02,
+def path_times(flow, plans: Sequence[TimeToReach], episodes: dict[str, torch.Tensor], dt: float | None = None,
                config: NavigationConfig = DEFAULT_TASK) -> torch.Tensor:
-    """Arrival time of the continuous-time feedback path of every episode (+inf where it does not arrive).
+    """Arrival time of the continuous-time feedback path of every episode (+inf where it does not arrive), with
+    Heun steps of `dt` (default Δt / 15 of the task: 0.02 on the wake).
 
     A realised trajectory of the true dynamics, so an upper bound on the true optimum; on the wake it is ~4 %
     below the Δx = 1/16 grid value (whose numerical diffusion is pessimistic) and close to the 1/32 one.
     """
+    dt = dt if dt is not None else config.dt / 15
     out = torch.full((episodes["start"].shape[0],), float("inf"), dtype=torch.float64)
     for k, p in enumerate(plans):
         idx = torch.nonzero(episodes["plan"] == k).reshape(-1)
@@ -168,7 +179,8 @@ def discrete_crosscheck(
     oracle = oracle_for([plan], flow, oracle_kwargs or VARIANTS["lookahead+capture"], config)
     orc = euler_rollout(oracle.heading, flow, start, tgt, phase, config=config, target_radius=radius)
     t_hj = plan.value(start[:, 0], start[:, 1], phase).double()
-    t_path = extract_path(plan, flow, start, phase, dt=0.02, max_time=plan.max_trip, obstacles=obstacles_of(config))
+    t_path = extract_path(plan, flow, start, phase, dt=config.dt / 15, max_time=plan.max_trip,
+                          obstacles=obstacles_of(config))
     t_path = t_path["arrival"].cpu()
     t_roll, t_orc = roll.trip_time.cpu(), orc.trip_time.cpu()
 
@@ -187,16 +199,18 @@ def discrete_crosscheck(
     }
 
 
-def format_report(res: dict) -> str:
-    """A plain-text table of `evaluate_oracle`'s result."""
+def format_report(res: dict, config: NavigationConfig = DEFAULT_TASK) -> str:
+    """A plain-text table of `evaluate_oracle`'s result on the task `config` (for its Δt and units)."""
+    unit = "D/U∞" if config.length_unit == "D" else "L/U_swim"
     lines = [f"episodes {res['n_episodes']}, finite T_opt {res['n_finite']}; T_opt (HJ grid value) median "
              f"{res['t_opt']['median']:.2f}, p10 {res['t_opt']['p10']:.2f}, p90 {res['t_opt']['p90']:.2f}, "
-             f"max {res['t_opt']['max']:.2f} D/U∞"]
+             f"max {res['t_opt']['max']:.2f} {unit}"]
     if "paths" in res:
         p = res["paths"]
-        lines.append(f"continuous feedback paths (Heun, dt 0.02): arrived {p['reached']}/{p['n']}, T_path/T_hj "
+        lines.append(f"continuous feedback paths (Heun, dt {config.dt / 15:.3g}): arrived {p['reached']}/{p['n']}, "
+                     "T_path/T_hj "
                      f"median {p['ratio_median']:.4f} (p10 {p['ratio_p10']:.4f}, p90 {p['ratio_p90']:.4f})")
-    head = f"{'oracle (Euler, Δt 0.3)':<20} {'success':>8}"
+    head = f"{f'oracle (Euler, Δt {config.dt:g})':<20} {'success':>8}"
     ys = [k for k in ("hj", "best") if k in next(iter(res["variants"].values()))]
     for y in ys:
         head += f" | T/T_{y}: {'p10':>6} {'median':>7} {'p90':>7} {'mean':>7}"
@@ -210,7 +224,7 @@ def format_report(res: dict) -> str:
 
 
 #: the task's numbers a solve depends on besides its keyword arguments (the success radius is its target radius)
-_SOLVE_FIELDS = ("swim_speed", "area", "cylinder_radius", "dt", "max_steps", "start_center", "start_radius")
+_SOLVE_FIELDS = ("swim_speed", "area", "cylinder_radius", "dt", "max_steps", "start_center", "start_radius", "flow")
 
 
 def solve_key(config: NavigationConfig, **kwargs) -> str:
@@ -252,34 +266,37 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--targets", type=int, default=4, help="targets drawn from the target disk (one solve each)")
     ap.add_argument("--episodes", type=int, default=100, help="episodes per target")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--spacing", type=float, default=1 / 16, help="grid spacing in D")
+    ap.add_argument("--spacing", type=float, default=None,
+                    help="grid spacing (default: the task's, navrl.planning.wake.default_spacing: 1/16 D on the wake)")
     ap.add_argument("--order", type=int, default=2, choices=(1, 2))
     ap.add_argument("--no-paths", action="store_true", help="skip the continuous-path yardstick")
     ap.add_argument("--no-compile", action="store_true")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the cores are shared)")
     ap.add_argument("--cache", type=Path, default=None, help="directory to keep solves in between runs")
     ap.add_argument("--dataset", type=Path, default=None, help="flow dataset (default: the packaged wake)")
-    ap.add_argument("--task", choices=("letter", "published"), default="letter",
-                    help="task preset: its success radius is the planner's end constraint (letter D/12, published D/6)")
+    ap.add_argument("--task", choices=("letter", "published", "double_gyre"), default="letter",
+                    help="task preset: its success radius is the planner's end constraint (letter D/12, published "
+                         "D/6, double_gyre L/50)")
     ap.add_argument("--dp", type=int, default=0, metavar="STEPS",
                     help="also the discrete-DP cross-check for every target, on a chain of STEPS env steps")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    from envs import FlowField
     from envs.navigation import task_preset
+    from envs.navigation.flows import build_flow
 
     task = task_preset(args.task)
-    flow = FlowField.load(args.dataset, channels=("u", "v"), area=task.area)
+    flow = build_flow(task, ("u", "v"), args.dataset)
     eps = sample_episodes(args.targets, args.episodes, flow.period, args.seed, config=task)
     t0 = time.perf_counter()
-    plans = solve_targets(flow, eps["targets"], args.cache, config=task, spacing=args.spacing, order=args.order,
+    spacing = args.spacing or default_spacing(task)
+    plans = solve_targets(flow, eps["targets"], args.cache, config=task, spacing=spacing, order=args.order,
                           compile=not args.no_compile)
-    print(f"task {args.task}: end constraint within {task.success_radius:.4g} D of the target")
+    print(f"task {args.task}: end constraint within {task.success_radius:.4g} {task.length_unit} of the target")
     print(f"solved {len(plans)} targets in {time.perf_counter() - t0:.1f} s "
           f"(steps per solve: {[p.info.get('steps') for p in plans]})")
     res = evaluate_oracle(flow, plans, eps, paths=not args.no_paths, config=task)
-    print(format_report(res))
+    print(format_report(res, task))
     for p in plans if args.dp else ():
         c = discrete_crosscheck(flow, p, n_steps=args.dp, seed=args.seed, config=task)
         print(f"DP cross-check, target {tuple(round(v, 3) for v in p.target.center)} ({c['dp_wall_s']:.0f} s): "

@@ -25,6 +25,14 @@ DEFAULT_TASK: NavigationConfig = TASKS["letter"]
 DEFAULT_SPACING = 1.0 / 16.0
 
 
+def default_spacing(config: NavigationConfig = DEFAULT_TASK) -> float:
+    """The planning grid's spacing for a task: 1/16 D on the cylinder tasks (the packaged dataset's nodes), else the
+    navigation area's height / 192 (L/192 on the double gyre: its L/50 arrival disk is ~4 cells across)."""
+    if config.cylinder_radius > 0:
+        return DEFAULT_SPACING
+    return (config.area[3] - config.area[2]) / 192.0
+
+
 def start_disk_of(config: NavigationConfig = DEFAULT_TASK) -> Disk:
     """The disk the task draws starts from."""
     return Disk(float(config.start_center[0]), float(config.start_center[1]), float(config.start_radius))
