@@ -173,3 +173,17 @@ def test_acceptance_ranges_follow_the_reynolds_number():
     assert check({"re": 200, "cl_amplitude": 1.13})[0][-1] is False  # Re = 400's lift is too strong at Re = 200
     far = {r[0]: r for r in check({"re": 1000, "strouhal": 0.24, "cd_mean": 1.5})}
     assert far["mean C_d"][-1] is None and far["St"][-1] is True
+
+
+def test_wake_family_paths_commands_and_the_shipped_wake_validates(tmp_path):
+    from envs.flow.field import default_dataset_path
+    from navrl.experiment.reynolds import ensure_wake, generate_command, validate_wake, wake_path
+
+    assert wake_path(400.0, tmp_path) == default_dataset_path()
+    assert wake_path(200.0, tmp_path) == tmp_path / "re200_d32.h5"
+    assert ensure_wake(400.0, tmp_path) == default_dataset_path()  # shipped: nothing generated
+    cmd = generate_command(1000.0, tmp_path / "x.h5", 48, threads=1, extra=["--domain", "-8", "22", "16"])
+    assert cmd[1:] == ["-m", "envs.flow.cfd", "--re", "1000", "--diameter-cells", "48", "--out",
+                       str(tmp_path / "x.h5"), "--threads", "1", "--domain", "-8", "22", "16"]
+    v = validate_wake(default_dataset_path())
+    assert v["ok"] and v["results"]["re"] == 400 and {c["quantity"] for c in v["checks"]} >= {"St", "mean C_d"}

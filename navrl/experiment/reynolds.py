@@ -1,0 +1,96 @@
+"""A family of cylinder wakes at several Reynolds numbers: generated on demand, validated, and swum through.
+
+Only the Re = 400 wake ships with the package (12 MB; the others would add 12 MB each). Any other Re is generated
+by our own solver the first time it is asked for (`python -m envs.flow.cfd`, with its progress bar and its resumable
+checkpoint, so an interrupted generation continues), into a data folder (default ``runs/wakes/``, git-ignored),
+then checked by `envs.flow.cfd.validate` exactly as the shipped one is: St against Henderson's 2-D fit, the forces
+against their Re's 2-D reference, the lift's steadiness, blockage, periodicity and divergence.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from envs.flow.field import default_dataset_path
+from envs.navigation import CylinderNavigationEnv, NavigationConfig
+
+from .config import EVAL_SEED
+from .evaluation import evaluate
+from .export import load_policy, task_config
+
+__all__ = ["WAKE_FAMILY", "ensure_wake", "generate_command", "success_by_wake", "validate_wake", "wake_path"]
+
+#: the Reynolds numbers of the family (the issue "Beyond one wake"); Re = 400 is the shipped wake
+WAKE_FAMILY = (100.0, 200.0, 400.0, 1000.0)
+#: the shipped wake's Re
+SHIPPED_RE = 400.0
+
+
+def wake_path(re: float, data_dir: Path, diameter_cells: int = 32) -> Path:
+    """Where the wake at `re` lives: the packaged file for Re = 400 at 32 cells per D, else
+    ``<data_dir>/re<Re>_d<cells>.h5``."""
+    if re == SHIPPED_RE and diameter_cells == 32:
+        return default_dataset_path()
+    return Path(data_dir) / f"re{re:g}_d{diameter_cells}.h5"
+
+
+def generate_command(re: float, out: Path, diameter_cells: int = 32, threads: int | None = None,
+                     extra: Sequence[str] = ()) -> list[str]:
+    """The solver command that writes the wake at `re` to `out` (resumes from ``<out>.ckpt`` if interrupted)."""
+    cmd = [sys.executable, "-m", "envs.flow.cfd", "--re", f"{re:g}", "--diameter-cells", str(diameter_cells),
+           "--out", str(out)]
+    if threads:
+        cmd += ["--threads", str(threads)]
+    return cmd + list(extra)
+
+
+def ensure_wake(re: float, data_dir: Path, diameter_cells: int = 32, threads: int | None = None,
+                extra: Sequence[str] = ()) -> Path:
+    """The wake at `re`, generated first if it is not there yet. Raises `RuntimeError` naming the command if the
+    solver fails (e.g. a wake that does not become periodic within its time limit)."""
+    path = wake_path(re, data_dir, diameter_cells)
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cmd = generate_command(re, path, diameter_cells, threads, extra)
+    print(" ".join(cmd[1:]), flush=True)
+    rc = subprocess.run(cmd).returncode
+    if rc != 0 or not path.exists():
+        raise RuntimeError(f"the solver stopped with exit code {rc} for Re = {re:g}: {' '.join(cmd[1:])} "
+                           "(rerun it to resume from its checkpoint)")
+    return path
+
+
+def validate_wake(path: Path) -> dict:
+    """`envs.flow.cfd.validate`'s numbers and checks for one dataset: {"results": {...}, "checks": [...], "ok"}."""
+    from envs.flow.cfd.validate import check, report
+
+    _, res, _ = report(path)
+    checks = [{"quantity": label, "value": value, "low": lo, "high": hi, "passed": ok}
+              for label, value, lo, hi, ok in check(res)]
+    keep = ("re", "strouhal", "strouhal_reference", "cd_mean", "cl_amplitude", "lift_ptp_spread", "blockage",
+            "periodicity_error", "divergence_relative", "diameter_cells", "shedding_period")
+    return {"path": str(path), "results": {k: res[k] for k in keep if k in res}, "checks": checks,
+            "ok": all(c["passed"] is not False for c in checks)}
+
+
+def success_by_wake(policies: Sequence[Path], wakes: dict[float, Path], episodes: int = 2500,
+                    task: NavigationConfig | None = None, seed: int = EVAL_SEED) -> list[dict]:
+    """Each policy, unchanged, on each wake (its own task otherwise): one row per (policy, Re)."""
+    rows = []
+    for path in map(Path, policies):
+        module, payload = load_policy(path)
+        config = task if task is not None else task_config(payload)
+        for re, wake in sorted(wakes.items()):
+            env = CylinderNavigationEnv(min(episodes, 2500), sensors=payload["sensors"], config=config,
+                                        flow=str(wake))
+            res = evaluate(env, module, episodes, seed=seed, keep_trajectories=0)
+            seed_of = path.stem.rsplit("_seed", 1)[1] if "_seed" in path.stem else ""
+            rows.append({"policy": str(path), "swimmer": payload["sensors"], "seed": seed_of, "re": re,
+                         "flow": str(wake), "episodes": res.episodes, "success_rate": res.success_rate,
+                         "outcomes": res.failure_breakdown()})
+            print(f"{path.name:24s} Re {re:6g}: {100 * res.success_rate:6.2f} %", flush=True)
+    return rows
