@@ -19,7 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from navrl.experiment.ablations import ABLATIONS, compare, evaluation_curves
+from navrl.experiment.ablations import ABLATIONS, compare, evaluate_ablation, evaluation_curves
 from navrl.experiment.figures import fig_ablation_curves
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,6 +43,11 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "run":
         a = ABLATIONS[args.name]
+        if a.evaluate_task:  # evaluation only: the baseline study's policies on the changed task
+            rows = evaluate_ablation(a, ROOT / "results" / f"study_{a.task}", ROOT / "results" / "ablations" / a.name)
+            for r in rows:
+                print(f"{a.swimmer} seed {r['seed']}: {100 * r['success_rate']:.2f} %")
+            return 0
         extra = [x for x in args.reproduce_args if x != "--"]
         cmd = [sys.executable, str(ROOT / "recipes" / "reproduce.py"),
                *a.command(ROOT / "results" / "ablations" / a.name), *extra]

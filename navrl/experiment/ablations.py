@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .study import mean_std
 
-__all__ = ["ABLATIONS", "Ablation", "compare", "evaluation_curves", "read_runs"]
+__all__ = ["ABLATIONS", "Ablation", "compare", "evaluate_ablation", "evaluation_curves", "read_runs"]
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,9 @@ class Ablation:
     reproduce_args: tuple[str, ...] = ()  # extra `recipes/reproduce.py` arguments that make the change
     task: str = "published"
     seeds: int = 5
+    #: an evaluation-only ablation: the baseline study's trained policies evaluated on the task with these numbers
+    #: changed (no training); empty for a training ablation
+    evaluate_task: tuple[tuple[str, object], ...] = ()
 
     def command(self, out: Path) -> list[str]:
         """The `recipes/reproduce.py` arguments of this ablation."""
@@ -48,7 +51,44 @@ ABLATIONS = {a.name: a for a in (
     Ablation("flow_blind_cmax2", "flow_blind", "ReF-ER C = 2 (ours 4): a tighter trust region, all else ours",
              ("--set", "c_max=2.0")),
     Ablation("vorticity_40k", "vorticity", "40,000 training episodes (ours 20,000)", ("--episodes", "40000")),
+    *(Ablation(f"{s}_arrival_segment", s, "evaluation only: arrival judged along each step's segment (ours: at "
+               "its end), the same trained policies and episodes", evaluate_task=(("arrival", "segment"),))
+      for s in ("flow_blind", "vorticity", "velocity")),
 )}
+
+
+def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: int = 2500) -> list[dict]:
+    """An evaluation-only ablation: each of the baseline study's policies of the swimmer on the changed task, on the
+    study's own evaluation episodes (the common seed, `episodes` per run); writes ``<out>/runs.csv`` (the study's
+    columns) and ``summary.json``."""
+    import json
+
+    from envs.navigation import task_preset, task_record
+
+    from .study import evaluate_policy_file
+
+    if not ablation.evaluate_task:
+        raise ValueError(f"{ablation.name} is a training ablation: run it with recipes/ablations.py run")
+    task = task_preset(ablation.task, **dict(ablation.evaluate_task))
+    policies = sorted((Path(baseline) / "policies").glob(f"{ablation.swimmer}_seed*.pt"))
+    if not policies:
+        raise FileNotFoundError(f"no {ablation.swimmer} policies in {baseline}/policies/")
+    rows = []
+    for path in policies:
+        res = evaluate_policy_file(path, episodes, task, keep=0)
+        o = res.failure_breakdown()
+        rows.append({"swimmer": ablation.swimmer, "seed": int(path.stem.rsplit("_seed", 1)[1]),
+                     "success_rate": res.success_rate, "exit": o["exit"], "collision": o["collision"],
+                     "timeout": o["timeout"], "episodes": res.episodes, "policy": str(path)})
+    Path(out).mkdir(parents=True, exist_ok=True)
+    with open(Path(out) / "runs.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (Path(out) / "summary.json").write_text(json.dumps(
+        {"ablation": ablation.name, "what": ablation.what, "baseline": str(baseline), "task": task_record(task),
+         "episodes_per_run": episodes, "runs": rows}, indent=2))
+    return rows
 
 
 def read_runs(folder: Path, swimmer: str) -> list[dict]:
@@ -60,6 +100,8 @@ def read_runs(folder: Path, swimmer: str) -> list[dict]:
 def evaluation_curves(folder: Path, swimmer: str) -> dict[str, list[tuple[int, float]]]:
     """Each run's periodic evaluations (training episode, success) from a study's ``periodic_evaluations.csv``."""
     curves: dict[str, list[tuple[int, float]]] = {}
+    if not (Path(folder) / "periodic_evaluations.csv").exists():  # an evaluation-only ablation trained nothing
+        return curves
     with open(Path(folder) / "periodic_evaluations.csv") as fh:
         for row in csv.DictReader(fh):
             if row["run"].startswith(f"{swimmer}_seed"):
