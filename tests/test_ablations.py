@@ -56,3 +56,29 @@ def test_each_ablation_is_a_reproduce_command():
                                     "--episodes", "40000"]
     assert all(a.seeds == 5 for a in ABLATIONS.values())
     assert _recipe("table", "--results", "/nonexistent").returncode == 1
+
+
+def test_an_evaluation_only_ablation_reevaluates_the_baselines_policies(tmp_path):
+    """`velocity_arrival_segment` trains nothing: the baseline study's velocity policies on the changed task, one
+    runs.csv row per policy, on the study's own episodes (segment arrival can only add arrivals)."""
+    import torch
+
+    from envs.navigation import task_preset
+    from navrl.experiment.ablations import evaluate_ablation
+    from navrl.experiment.export import export_policy
+    from navrl.experiment.study import evaluate_policy_file
+    from navrl.vracer.networks import make_actor_critic
+
+    torch.manual_seed(0)
+    base = tmp_path / "study_published"
+    for seed in (0, 1):
+        export_policy(base / "policies" / f"velocity_seed{seed}.pt", make_actor_critic(4, 1).net, {}, "velocity",
+                      task_preset("published"))
+    a = ABLATIONS["velocity_arrival_segment"]
+    rows = evaluate_ablation(a, base, tmp_path / "out", episodes=64)
+    assert [r["seed"] for r in rows] == [0, 1] and all(r["episodes"] == 64 for r in rows)
+    on_baseline = evaluate_policy_file(base / "policies" / "velocity_seed0.pt", 64, task_preset("published"))
+    assert rows[0]["success_rate"] >= on_baseline.success_rate
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["task"]["arrival"] == "segment"
+    with pytest.raises(ValueError, match="training ablation"):
+        evaluate_ablation(ABLATIONS["vorticity_40k"], base, tmp_path / "x")
