@@ -52,6 +52,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--task", default=None, help="evaluate on this task preset (default: each policy's own)")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="evaluation seed (default: the common one)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default <first study>/noise)")
+    p.add_argument("--cache", type=Path, default=None,
+                   help="keep each measured point here; a rerun reads them back (default <out>/cache)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
@@ -67,7 +69,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         task = task_preset(args.task)
     t = time.perf_counter()
     rows = noise_sweep(files, sorted(args.sigmas), args.episodes, task=task, seed=args.seed,
-                       progress=not args.no_progress)
+                       progress=not args.no_progress, cache=args.cache or out / "cache")
     summary = summarize_sweep(rows)
     wall = time.perf_counter() - t
     out.mkdir(parents=True, exist_ok=True)

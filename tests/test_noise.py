@@ -64,3 +64,15 @@ def test_noise_sweep_same_episodes_every_level(tmp_path):
     summary = summarize_sweep(rows)
     assert {(s["swimmer"], s["sigma"]) for s in summary} == {("velocity", 0.0), ("velocity", 0.5),
                                                               ("flow_blind", 0.0), ("flow_blind", 0.5)}
+
+
+def test_the_sweep_reads_its_cache_back(tmp_path):
+    torch.manual_seed(0)
+    env = CylinderNavigationEnv(1, sensors="velocity", task="published")
+    path = export_policy(tmp_path / "velocity_seed0.pt", make_actor_critic(4, 1).net, {}, "velocity", env.config)
+    first = noise_sweep([path], (0.0, 0.1), episodes=32, batch=32, progress=False, cache=tmp_path / "cache")
+    assert len(list((tmp_path / "cache").glob("*.json"))) == 2
+    for f in (tmp_path / "cache").glob("*sigma0.1_*.json"):  # a cached row is read, not measured again
+        f.write_text(f.read_text().replace('"success_rate": ', '"success_rate": 0.0, "was": '))
+    again = noise_sweep([path], (0.0, 0.1), episodes=32, batch=32, progress=False, cache=tmp_path / "cache")
+    assert again[0] == first[0] and again[1]["success_rate"] == 0.0

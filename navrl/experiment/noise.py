@@ -11,13 +11,15 @@ standard error between consecutive levels (more noise should not help).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_numbers
 from envs.navigation.flows import channel_scales
 
 from .config import EVAL_SEED
@@ -45,10 +47,13 @@ def noise_sweep(
     seed: int = EVAL_SEED,
     batch: int = 2500,
     progress: bool = True,
+    cache: Path | None = None,
 ) -> list[dict]:
     """One row per (policy file, σ): swimmer, seed, σ, success rate, the outcome fractions and the noise stds used.
 
-    `task` defaults to each policy's own; the flow is loaded once per policy (its sensors' channels)."""
+    `task` defaults to each policy's own; the flow is loaded once per policy (its sensors' channels). With `cache`,
+    every row is also written there as it is measured and read back instead of measured again (a stopped sweep
+    continues where it stopped; the key holds the policy, σ, episodes, seed and task)."""
     if not policies:
         raise ValueError("no policy files given")
     if episodes < 1 or not sigmas or any(s < 0 for s in sigmas):
@@ -58,6 +63,11 @@ def noise_sweep(
     for path in map(Path, policies):
         module, payload = load_policy(path)
         config = task if task is not None else task_config(payload)
+        keys = {sigma: _cache_file(cache, path, sigma, episodes, seed, config) for sigma in sigmas}
+        if cache is not None and all(k.exists() for k in keys.values()):
+            rows += [json.loads(keys[sigma].read_text()) for sigma in sigmas]
+            bar.update(len(sigmas))
+            continue
         swimmer, run_seed = _swimmer_seed(path, payload)
         env0 = CylinderNavigationEnv(min(batch, episodes), sensors=payload["sensors"], config=config)
         clean = evaluate(env0, module, episodes, seed=seed, keep_trajectories=0)
@@ -76,9 +86,20 @@ def noise_sweep(
                          "episodes": res.episodes, "success_rate": res.success_rate,
                          "outcomes": res.failure_breakdown(), "noise_std": used,
                          "noise_free_sensors": not senses_flow})
+            if cache is not None:
+                keys[sigma].parent.mkdir(parents=True, exist_ok=True)
+                keys[sigma].write_text(json.dumps(rows[-1]))
             bar.update()
     bar.close()
     return rows
+
+
+def _cache_file(cache: Path | None, policy: Path, sigma: float, episodes: int, seed: int,
+                config: NavigationConfig) -> Path:
+    if cache is None:
+        return Path()
+    digest = hashlib.sha1(f"{policy.resolve()}|{episodes}|{seed}|{task_numbers(config)}".encode()).hexdigest()[:12]
+    return Path(cache) / f"{policy.stem}_sigma{sigma:g}_{digest}.json"
 
 
 def monotone(points: Sequence[tuple[float, float]], episodes: int) -> bool:
