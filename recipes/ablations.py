@@ -62,12 +62,14 @@ def main(argv: list[str] | None = None) -> int:
             continue
         row = compare(a, folder, baseline)
         rows.append(row)
-        panels.append((row, evaluation_curves(folder, a.swimmer), evaluation_curves(baseline, a.swimmer)))
+        if not a.evaluate_task:  # evaluation-only ablations trained nothing: no curves to draw
+            panels.append((row, evaluation_curves(folder, a.swimmer), evaluation_curves(baseline, a.swimmer)))
     if not rows:
         print(f"no finished ablation under {out}/ (run one: python recipes/ablations.py run NAME)")
         return 1
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    fig_ablation_curves(panels).savefig(out / "figures" / "ablation_curves.png", dpi=110)
+    if panels:
+        fig_ablation_curves(panels).savefig(out / "figures" / "ablation_curves.png", dpi=110)
     (out / "summary.json").write_text(json.dumps(rows, indent=2))
     keys = ["name", "swimmer", "task", "what", "runs", "success_mean_percent", "success_std_percent",
             "baseline_mean_percent", "baseline_std_percent", "difference_in_baseline_std"]

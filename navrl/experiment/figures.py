@@ -14,6 +14,7 @@ Each function returns its matplotlib figure (drawn on ``pyplot()``'s headless ba
 from __future__ import annotations
 
 import math
+import textwrap
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -354,9 +355,13 @@ def fig_ablation_curves(panels: list[tuple[dict, dict, dict]]) -> Figure:
     ablation, ``(row, curves, baseline_curves)`` with ``row`` from `navrl.experiment.ablations.compare`; baseline
     seeds grey, ablation seeds coloured, both final 5-seed means dashed."""
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.7), squeeze=False, sharey=True)
+    cols = min(3, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.9 * rows), squeeze=False, sharey=True)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.set_visible(False)
     colors = plt.get_cmap("tab10").colors
-    for ax, (row, curves, baseline) in zip(axes[0], panels, strict=True):
+    for ax, (row, curves, baseline) in zip(axes.flat, panels, strict=False):
         for i, points in enumerate(baseline.values()):
             steps, values = zip(*points, strict=True)
             ax.plot(steps, [100 * v for v in values], "-", lw=0.9, color="0.65",
@@ -369,7 +374,7 @@ def fig_ablation_curves(panels: list[tuple[dict, dict, dict]]) -> Figure:
                    label=f"baseline final {row['baseline_mean_percent']:.1f} %")
         ax.axhline(row["success_mean_percent"], color="k", ls="--", lw=0.9,
                    label=f"ablation final {row['success_mean_percent']:.1f} %")
-        ax.set_title(f"{row['name']}\n{row['what']}", fontsize=8)
+        ax.set_title(f"{row['name']}\n" + textwrap.fill(row["what"], 60), fontsize=8)
         ax.set_xlabel("training episode")
         ax.set_ylim(0, 101)
         ax.legend(loc="upper left", fontsize=6)
