@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--task", choices=tuple(TASKS), default=None, help="task preset (default: the policy's own)")
+    ap.add_argument("--flow", default=None, help="another flow (a name or a navrl HDF5 wake; default: the task's)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
 
     per_target = math.ceil(args.episodes / args.targets)
     n = per_target * args.targets
-    env = env_for(payload, min(n, 2500), device=args.device, task=args.task)
+    env = env_for(payload, min(n, 2500), device=args.device, task=args.task, flow=args.flow)
     task = env.config
     flow = env.flow
     eps = sample_episodes(args.targets, per_target, flow.shedding_period, args.seed, config=task)

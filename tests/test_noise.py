@@ -76,3 +76,19 @@ def test_the_sweep_reads_its_cache_back(tmp_path):
         f.write_text(f.read_text().replace('"success_rate": ', '"success_rate": 0.0, "was": '))
     again = noise_sweep([path], (0.0, 0.1), episodes=32, batch=32, progress=False, cache=tmp_path / "cache")
     assert again[0] == first[0] and again[1]["success_rate"] == 0.0
+
+
+def test_training_with_noise_builds_noisy_collection_envs():
+    import dataclasses
+
+    from navrl.experiment.config import SwimmerConfig, parse_args, task_of
+    from navrl.experiment.factories import make_env
+
+    cfg = parse_args(SwimmerConfig(), ["--sensor-noise", "0.1", "--task", "published", "--sensors", "vorticity"])
+    assert cfg.sensor_noise == 0.1 and task_of(cfg).success_radius == pytest.approx(1 / 6)
+    env = make_env(cfg.sensors, 4, 0, task=task_of(cfg), sensor_noise=cfg.sensor_noise)
+    rms = channel_scales(env.base_env.flow, env.base_env.config.area)["omega"]
+    assert [s.noise for s in env.base_env.sensors[1:]] == [pytest.approx((0.1 * rms,))] * 2
+    assert all(not s.noisy for s in make_env("vorticity", 4, 0, task="published").base_env.sensors)
+    gyre = task_of(dataclasses.replace(cfg, task="letter", flow="double_gyre"))
+    assert gyre.flow == "double_gyre" and gyre.success_radius == pytest.approx(1 / 12)  # the letter's geometry
