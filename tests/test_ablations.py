@@ -82,3 +82,10 @@ def test_an_evaluation_only_ablation_reevaluates_the_baselines_policies(tmp_path
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["task"]["arrival"] == "segment"
     with pytest.raises(ValueError, match="training ablation"):
         evaluate_ablation(ABLATIONS["vorticity_40k"], base, tmp_path / "x")
+
+
+def test_peak_drop_measures_the_fall_from_the_best_evaluation():
+    from navrl.experiment.ablations import peak_drop
+
+    assert peak_drop({"a": [(2000, 0.168), (4000, 0.078)], "b": [(2000, 0.1), (4000, 0.2)]}) == pytest.approx(4.5)
+    assert peak_drop({}) is None

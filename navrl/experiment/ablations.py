@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .study import mean_std
 
-__all__ = ["ABLATIONS", "Ablation", "compare", "evaluate_ablation", "evaluation_curves", "read_runs"]
+__all__ = ["ABLATIONS", "Ablation", "compare", "evaluate_ablation", "evaluation_curves", "peak_drop", "read_runs"]
 
 
 @dataclass(frozen=True)
@@ -119,8 +119,18 @@ def compare(ablation: Ablation, folder: Path, baseline: Path) -> dict:
         raise ValueError(f"no {ablation.swimmer} runs in {folder if not ours else baseline}/runs.csv")
     (m, s), (bm, bs) = mean_std(ours), mean_std(base)
     diff = (m - bm) / bs if bs else None
+    drop, base_drop = peak_drop(evaluation_curves(folder, ablation.swimmer)), peak_drop(
+        evaluation_curves(baseline, ablation.swimmer))
     return {"name": ablation.name, "swimmer": ablation.swimmer, "task": ablation.task, "what": ablation.what,
             "runs": len(ours), "success_mean_percent": m, "success_std_percent": s, "baseline_mean_percent": bm,
             "baseline_std_percent": bs, "difference_in_baseline_std": diff,
             "per_seed_percent": ours, "baseline_per_seed_percent": base,
-            "beyond_two_std": diff is not None and math.fabs(diff) > 2}
+            "beyond_two_std": diff is not None and math.fabs(diff) > 2,
+            "peak_to_final_drop_points": drop, "baseline_peak_to_final_drop_points": base_drop}
+
+
+def peak_drop(curves: dict[str, list[tuple[int, float]]]) -> float | None:
+    """How far runs fall back from their best periodic evaluation: the mean over runs of (peak − last) success in
+    points (None without curves). A collapse like the letter-task flow-blind seed 0 (16.8 % → 7.8 %) shows here."""
+    drops = [100 * (max(v for _, v in pts) - sorted(pts)[-1][1]) for pts in curves.values() if pts]
+    return sum(drops) / len(drops) if drops else None
