@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import torch
 
-from .field import GRADIENT_CHANNELS, FlowFieldError
+from .field import GRADIENT_CHANNELS, FlowFieldError, channel_position, require_covers
 
 #: what an analytic flow can give: the velocity, the vorticity and the four velocity gradients (no pressure)
 ANALYTIC_CHANNELS = ("u", "v", "omega", *GRADIENT_CHANNELS)
@@ -98,21 +98,11 @@ class AnalyticFlow:
         return torch.linspace(self._bounds[2], self._bounds[3], self.shape[0], dtype=torch.float64)
 
     def channel_index(self, name: str) -> int:
-        try:
-            return self.channels.index(name)
-        except ValueError:
-            raise KeyError(f"channel '{name}' not loaded; loaded: {self.channels}") from None
+        return channel_position(self.channels, name)
 
     def check_covers(self, area: tuple[float, float, float, float]) -> None:
         """Raise if the formula's domain does not contain the rectangle (x_min, x_max, y_min, y_max)."""
-        bx0, bx1, by0, by1 = self._bounds
-        ax0, ax1, ay0, ay1 = area
-        tol = 1e-9
-        if ax0 < bx0 - tol or ax1 > bx1 + tol or ay0 < by0 - tol or ay1 > by1 + tol:
-            raise FlowFieldError(
-                f"{type(self).__name__} is defined on x ∈ [{bx0:g}, {bx1:g}], y ∈ [{by0:g}, {by1:g}], which does not "
-                f"contain the requested area x ∈ [{ax0:g}, {ax1:g}], y ∈ [{ay0:g}, {ay1:g}]"
-            )
+        require_covers(self._bounds, area, f"{type(self).__name__} is defined on", tol=1e-9)
 
     def with_channels(self, channels: Sequence[str]) -> AnalyticFlow:
         """A copy that samples `channels` (the formula is the same)."""

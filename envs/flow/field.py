@@ -138,6 +138,26 @@ def write_dataset(
     return path
 
 
+def channel_position(channels: Sequence[str], name: str) -> int:
+    """The column of channel `name` in `channels`; a KeyError that lists what is loaded if it is not there."""
+    try:
+        return tuple(channels).index(name)
+    except ValueError:
+        raise KeyError(f"channel '{name}' not loaded; loaded: {tuple(channels)}") from None
+
+
+def require_covers(bounds: Sequence[float], area: Sequence[float], what: str, tol: float) -> None:
+    """Raise `FlowFieldError` unless the rectangle `bounds` contains `area` (both x_min, x_max, y_min, y_max);
+    `what` starts the message (e.g. "the grid covers")."""
+    bx0, bx1, by0, by1 = bounds
+    ax0, ax1, ay0, ay1 = area
+    if ax0 < bx0 - tol or ax1 > bx1 + tol or ay0 < by0 - tol or ay1 > by1 + tol:
+        raise FlowFieldError(
+            f"{what} x ∈ [{bx0:g}, {bx1:g}], y ∈ [{by0:g}, {by1:g}], "
+            f"which does not contain the requested area x ∈ [{ax0:g}, {ax1:g}], y ∈ [{ay0:g}, {ay1:g}]"
+        )
+
+
 class FlowField:
     """Time-periodic 2-D flow on a uniform grid, held as one (n_t, ny, nx, C) tensor on a device.
 
@@ -308,21 +328,11 @@ class FlowField:
         return self.y0 + torch.arange(self.shape[0], dtype=torch.float64) * self.dy
 
     def channel_index(self, name: str) -> int:
-        try:
-            return self.channels.index(name)
-        except ValueError:
-            raise KeyError(f"channel '{name}' not loaded; loaded: {self.channels}") from None
+        return channel_position(self.channels, name)
 
     def check_covers(self, area: tuple[float, float, float, float]) -> None:
         """Raise if the grid does not contain the rectangle (x_min, x_max, y_min, y_max)."""
-        bx0, bx1, by0, by1 = self.bounds
-        ax0, ax1, ay0, ay1 = area
-        tol = 1e-6
-        if ax0 < bx0 - tol or ax1 > bx1 + tol or ay0 < by0 - tol or ay1 > by1 + tol:
-            raise FlowFieldError(
-                f"the grid covers x ∈ [{bx0:g}, {bx1:g}], y ∈ [{by0:g}, {by1:g}], "
-                f"which does not contain the requested area x ∈ [{ax0:g}, {ax1:g}], y ∈ [{ay0:g}, {ay1:g}]"
-            )
+        require_covers(self.bounds, area, "the grid covers", tol=1e-6)
 
     def to(self, device: torch.device | str) -> FlowField:
         """A copy on another device (the same object if already there)."""
