@@ -45,6 +45,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--episodes", type=int, default=12_500, help="evaluation episodes per policy (default %(default)s)")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="evaluation seed (default: the common one)")
     p.add_argument("--out", type=Path, default=Path("results/double_gyre"), help="output folder")
+    p.add_argument("--settings", action="store_true",
+                   help="also the naive heading under other choices of the gyre's unstated numbers (Δt, time limit, "
+                        "arrival rule, disks, phase, radius, U_swim): <out>/naive_settings.json, 4,000 episodes a row")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     if args.episodes < 1:
@@ -77,6 +80,9 @@ def main(argv: list[str] | None = None) -> dict:
                         "published_mean_percent": published[group][0], "published_std_percent": published[group][1],
                         "difference_in_published_std": (m - published[group][0]) / published[group][1]}
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.settings:
+        settings = naive_settings(args.seed)
+        (args.out / "naive_settings.json").write_text(json.dumps(settings, indent=2))
     summary = {"task": task_record(task), "episodes_per_policy": args.episodes, "seed": args.seed,
                "command": ["recipes/double_gyre.py", *(sys.argv[1:] if argv is None else argv)],
                "wall_seconds": time.perf_counter() - started, "table": table, "policies": rows}
@@ -100,6 +106,36 @@ def main(argv: list[str] | None = None) -> dict:
               f"{r['published_std_percent']:.1f} % {r['difference_in_published_std']:+8.1f}")
     print(f"wrote {args.out}/double_gyre.json, double_gyre.csv, trajectories.png")
     return summary
+
+
+#: the naive sensitivity rows: a label and the `task_preset("double_gyre", ...)` overrides
+SETTINGS = [
+    ("ours: Δt 0.01, 300 steps (T 3)", {}),
+    ("Δt 0.005, T 3", {"dt": 0.005, "max_steps": 600}),
+    ("Δt 0.02, T 3", {"dt": 0.02, "max_steps": 150}),
+    ("Δt 0.03, T 3", {"dt": 0.03, "max_steps": 100}),
+    ("Δt 0.01, T 2", {"max_steps": 200}),
+    ("Δt 0.01, T 5", {"max_steps": 500}),
+    ("Δt 0.01, T 10", {"max_steps": 1000}),
+    ("arrival along the step", {"arrival": "segment"}),
+    ("start and target disks swapped", {"start_center": (0.5, 0.5), "target_center": (1.5, 0.5)}),
+    ("no random phase", {"random_phase": False}),
+    ("success radius L/25", {"success_radius": 0.04}),
+    ("U_swim 2 (A, ω follow), Δt 0.005", {"swim_speed": 2.0, "dt": 0.005, "max_steps": 300}),
+]
+
+
+def naive_settings(seed: int, episodes: int = 4000) -> list[dict]:
+    """The naive heading's success under each of `SETTINGS`, on the same seed and batch (2,000 swimmers)."""
+    rows = []
+    for label, overrides in SETTINGS:
+        env = CylinderNavigationEnv(2000, sensors="flow_blind", config=task_preset("double_gyre", **overrides))
+        res = evaluate(env, naive_policy(), episodes, seed=seed, keep_trajectories=0)
+        rows.append({"setting": label, "overrides": {k: list(v) if isinstance(v, tuple) else v
+                                                     for k, v in overrides.items()},
+                     "episodes": episodes, "success_rate": res.success_rate, **res.failure_breakdown()})
+        print(f"naive, {label:36s} {100 * res.success_rate:6.2f} %", flush=True)
+    return rows
 
 
 def _trajectories(shown, flow, task):
