@@ -7,7 +7,8 @@
 `run` is `recipes/reproduce.py` on the ablation's swimmer with its change (extra arguments after `--` go to
 reproduce.py, e.g. `-- --resume` or `-- --processes 1`); the baseline of an ablation on task T is
 `results/study_<T>/`.  `table` writes `results/ablations/ablations.csv`, `summary.json` and
-`figures/ablation_curves.png`, and prints the table as Markdown.
+`figures/ablation_curves.png`, and prints the table as Markdown.  A flow ablation (e.g. `flow_blind_tall_domain`)
+first generates its wake with our solver into `runs/wakes/` (resumable), then trains and evaluates on it.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from navrl.experiment.ablations import ABLATIONS, compare, evaluate_ablation, ev
 from navrl.experiment.figures import fig_ablation_curves
 
 ROOT = Path(__file__).resolve().parents[1]
+#: where a flow ablation's wake is generated (git-ignored; regenerated on demand)
+WAKES = ROOT / "runs" / "wakes"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,14 +46,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.command == "run":
         a = ABLATIONS[args.name]
-        if a.evaluate_task:  # evaluation only: the baseline study's policies on the changed task
-            rows = evaluate_ablation(a, ROOT / "results" / f"study_{a.task}", ROOT / "results" / "ablations" / a.name)
+        if not a.trains:  # evaluation only: the baseline study's policies on the changed task
+            rows = evaluate_ablation(a, ROOT / "results" / f"study_{a.task}", ROOT / "results" / "ablations" / a.name,
+                                     data_dir=WAKES)
             for r in rows:
                 print(f"{a.swimmer} seed {r['seed']}: {100 * r['success_rate']:.2f} %")
             return 0
         extra = [x for x in args.reproduce_args if x != "--"]
+        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable, ~1 h on one core)
+            a.flow_path(WAKES, generate=True)
         cmd = [sys.executable, str(ROOT / "recipes" / "reproduce.py"),
-               *a.command(ROOT / "results" / "ablations" / a.name), *extra]
+               *a.command(ROOT / "results" / "ablations" / a.name, WAKES), *extra]
         print(" ".join(cmd[1:]), flush=True)
         return subprocess.run(cmd).returncode  # the study's own script, with this ablation's arguments
 
@@ -62,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         row = compare(a, folder, baseline)
         rows.append(row)
-        if not a.evaluate_task:  # evaluation-only ablations trained nothing: no curves to draw
+        if a.trains:  # evaluation-only ablations trained nothing: no curves to draw
             panels.append((row, evaluation_curves(folder, a.swimmer), evaluation_curves(baseline, a.swimmer)))
     if not rows:
         print(f"no finished ablation under {out}/ (run one: python recipes/ablations.py run NAME)")

@@ -29,15 +29,10 @@ from navrl.experiment.study import mean_std
 
 
 def wakes(args: argparse.Namespace) -> dict[float, Path]:
-    extra = []
-    if args.domain:
-        extra = ["--domain", *map(str, args.domain)]
-    suffix = "" if not args.domain else "_domain" + "_".join(f"{d:g}" for d in args.domain)
-    data_dir = args.data_dir if not suffix else args.data_dir / suffix.lstrip("_")
     out = {}
     for re in args.re:
         try:
-            out[re] = ensure_wake(re, data_dir, args.diameter_cells, args.threads, extra)
+            out[re] = ensure_wake(re, args.data_dir, args.diameter_cells, args.threads, args.domain)
         except RuntimeError as err:
             print(f"error: {err}", file=sys.stderr)
     return out

@@ -89,3 +89,37 @@ def test_peak_drop_measures_the_fall_from_the_best_evaluation():
 
     assert peak_drop({"a": [(2000, 0.168), (4000, 0.078)], "b": [(2000, 0.1), (4000, 0.2)]}) == pytest.approx(4.5)
     assert peak_drop({}) is None
+
+
+def test_a_flow_ablation_trains_and_evaluates_on_its_own_wake(tmp_path):
+    """`flow_blind_tall_domain` names its wake's file for reproduce.py; its evaluation-only twin swims the baseline's
+    policies through that wake. With the shipped wake copied to where the tall wake would be, nothing is generated
+    and the result equals the baseline's own evaluation episode for episode."""
+    import shutil
+
+    import torch
+
+    from envs.flow.field import default_dataset_path
+    from envs.navigation import task_preset
+    from navrl.experiment.ablations import evaluate_ablation
+    from navrl.experiment.export import export_policy
+    from navrl.experiment.study import evaluate_policy_file
+    from navrl.vracer.networks import make_actor_critic
+
+    a = ABLATIONS["flow_blind_tall_domain"]
+    wake = tmp_path / "wakes" / "domain-8_22_16" / "re400_d32.h5"
+    assert a.trains and a.command(Path("x"), tmp_path / "wakes")[-2:] == ["--flow", str(wake)]
+    with pytest.raises(ValueError, match="data folder"):
+        a.command(Path("x"))
+    wake.parent.mkdir(parents=True)
+    shutil.copy(default_dataset_path(), wake)
+    torch.manual_seed(0)
+    base = tmp_path / "study_published"
+    export_policy(base / "policies" / "flow_blind_seed0.pt", make_actor_critic(2, 1).net, {}, "flow_blind",
+                  task_preset("published"))
+    twin = ABLATIONS["flow_blind_tall_domain_unchanged"]
+    assert not twin.trains
+    rows = evaluate_ablation(twin, base, tmp_path / "out", episodes=64, data_dir=tmp_path / "wakes")
+    same = evaluate_policy_file(base / "policies" / "flow_blind_seed0.pt", 64, task_preset("published"))
+    assert rows[0]["success_rate"] == same.success_rate and rows[0]["timeout"] == same.failure_breakdown()["timeout"]
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["task"]["flow"] == str(wake)

@@ -182,7 +182,10 @@ def test_wake_family_paths_commands_and_the_shipped_wake_validates(tmp_path):
     assert wake_path(400.0, tmp_path) == default_dataset_path()
     assert wake_path(200.0, tmp_path) == tmp_path / "re200_d32.h5"
     assert ensure_wake(400.0, tmp_path) == default_dataset_path()  # shipped: nothing generated
-    cmd = generate_command(1000.0, tmp_path / "x.h5", 48, threads=1, extra=["--domain", "-8", "22", "16"])
+    tall = tmp_path / "domain-8_22_16" / "re400_d32.h5"  # a taller domain at Re = 400 is not the shipped wake
+    assert wake_path(400.0, tmp_path, domain=(-8, 22, 16)) == tall
+    assert wake_path(400.0, tmp_path, domain=(-8, 22, 8)) == default_dataset_path()  # the default domain is
+    cmd = generate_command(1000.0, tmp_path / "x.h5", 48, threads=1, domain=(-8, 22, 16))
     assert cmd[1:] == ["-m", "envs.flow.cfd", "--re", "1000", "--diameter-cells", "48", "--out",
                        str(tmp_path / "x.h5"), "--threads", "1", "--domain", "-8", "22", "16"]
     v = validate_wake(default_dataset_path())

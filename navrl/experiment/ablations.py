@@ -32,11 +32,34 @@ class Ablation:
     #: an evaluation-only ablation: the baseline study's trained policies evaluated on the task with these numbers
     #: changed (no training); empty for a training ablation
     evaluate_task: tuple[tuple[str, object], ...] = ()
+    #: a flow ablation: the wake (Re, cells per D, solver domain (x_min, x_max, half_height) in D) from our own
+    #: solver that replaces the task's flow, in training and evaluation alike; generated on demand
+    wake: tuple[float, int, tuple[float, float, float]] | None = None
+    #: evaluation only even with no task number changed (a flow ablation of the baseline's own policies)
+    evaluation_only: bool = False
 
-    def command(self, out: Path) -> list[str]:
-        """The `recipes/reproduce.py` arguments of this ablation."""
+    @property
+    def trains(self) -> bool:
+        """False for an evaluation-only ablation (the baseline study's policies on the changed task or flow)."""
+        return not (self.evaluate_task or self.evaluation_only)
+
+    def command(self, out: Path, data_dir: Path | None = None) -> list[str]:
+        """The `recipes/reproduce.py` arguments of this ablation (a flow ablation also names its wake's file under
+        `data_dir`: generate it first with `flow_path(data_dir, generate=True)`)."""
+        flow = ["--flow", str(self.flow_path(data_dir))] if self.wake is not None else []
         return ["--task", self.task, "--swimmers", self.swimmer, "--seeds", str(self.seeds), "--out", str(out),
-                *self.reproduce_args]
+                *self.reproduce_args, *flow]
+
+    def flow_path(self, data_dir: Path | None, generate: bool = False, threads: int | None = 1) -> Path:
+        """The file of this ablation's wake under `data_dir` (generated first if `generate` and missing)."""
+        from .reynolds import ensure_wake, wake_path
+
+        if self.wake is None or data_dir is None:
+            raise ValueError(f"{self.name} is not a flow ablation, or no data folder was given for its wake")
+        re, cells, domain = self.wake
+        if generate:
+            return ensure_wake(re, data_dir, cells, threads, domain)
+        return wake_path(re, data_dir, cells, domain)
 
 
 #: the ablations the two studies call for (see docs/study.md, "Ablations"); each is run by
@@ -50,6 +73,12 @@ ABLATIONS = {a.name: a for a in (
              ("--set", "memory_size=262144")),
     Ablation("flow_blind_cmax2", "flow_blind", "ReF-ER C = 2 (ours 4): a tighter trust region, all else ours",
              ("--set", "c_max=2.0")),
+    Ablation("flow_blind_tall_domain", "flow_blind", "the flow: our Re = 400 wake recomputed in a domain twice as "
+             "tall (±16 D, blockage 3.1 %; ours ±8 D, 6.2 %), trained and evaluated on it",
+             wake=(400.0, 32, (-8.0, 22.0, 16.0))),
+    Ablation("flow_blind_tall_domain_unchanged", "flow_blind", "evaluation only: the baseline's flow-blind policies "
+             "swum unchanged through the twice-as-tall-domain wake", wake=(400.0, 32, (-8.0, 22.0, 16.0)),
+             evaluation_only=True),
     Ablation("vorticity_40k", "vorticity", "40,000 training episodes (ours 20,000)", ("--episodes", "40000")),
     *(Ablation(f"{s}_arrival_segment", s, "evaluation only: arrival judged along each step's segment (ours: at "
                "its end), the same trained policies and episodes", evaluate_task=(("arrival", "segment"),))
@@ -57,19 +86,23 @@ ABLATIONS = {a.name: a for a in (
 )}
 
 
-def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: int = 2500) -> list[dict]:
-    """An evaluation-only ablation: each of the baseline study's policies of the swimmer on the changed task, on the
-    study's own evaluation episodes (the common seed, `episodes` per run); writes ``<out>/runs.csv`` (the study's
-    columns) and ``summary.json``."""
+def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: int = 2500,
+                      data_dir: Path | None = None) -> list[dict]:
+    """An evaluation-only ablation: each of the baseline study's policies of the swimmer on the changed task (and
+    flow: its wake under `data_dir`, generated if missing), on the study's own evaluation episodes (the common
+    seed, `episodes` per run); writes ``<out>/runs.csv`` (the study's columns) and ``summary.json``."""
     import json
 
     from envs.navigation import task_preset, task_record
 
     from .study import evaluate_policy_file
 
-    if not ablation.evaluate_task:
+    if ablation.trains:
         raise ValueError(f"{ablation.name} is a training ablation: run it with recipes/ablations.py run")
-    task = task_preset(ablation.task, **dict(ablation.evaluate_task))
+    changes = dict(ablation.evaluate_task)
+    if ablation.wake is not None:
+        changes["flow"] = str(ablation.flow_path(data_dir, generate=True))
+    task = task_preset(ablation.task, **changes)
     policies = sorted((Path(baseline) / "policies").glob(f"{ablation.swimmer}_seed*.pt"))
     if not policies:
         raise FileNotFoundError(f"no {ablation.swimmer} policies in {baseline}/policies/")

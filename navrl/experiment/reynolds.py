@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from envs.flow.cfd.solver import CylinderConfig
 from envs.flow.field import default_dataset_path
 from envs.navigation import CylinderNavigationEnv, NavigationConfig
 
@@ -21,7 +22,9 @@ from .config import EVAL_SEED
 from .evaluation import evaluate
 from .export import load_policy, task_config
 
-__all__ = ["WAKE_FAMILY", "ensure_wake", "generate_command", "success_by_wake", "validate_wake", "wake_path"]
+__all__ = [
+    "DEFAULT_DOMAIN", "WAKE_FAMILY", "ensure_wake", "generate_command", "success_by_wake", "validate_wake", "wake_path",
+]
 
 #: the Reynolds numbers of the family (the issue "Beyond one wake"); Re = 400 is the shipped wake
 WAKE_FAMILY = (100.0, 200.0, 400.0, 1000.0)
@@ -29,33 +32,54 @@ WAKE_FAMILY = (100.0, 200.0, 400.0, 1000.0)
 SHIPPED_RE = 400.0
 
 
-def wake_path(re: float, data_dir: Path, diameter_cells: int = 32) -> Path:
-    """Where the wake at `re` lives: the packaged file for Re = 400 at 32 cells per D, else
-    ``<data_dir>/re<Re>_d<cells>.h5``."""
-    if re == SHIPPED_RE and diameter_cells == 32:
+#: the solver's default domain (x_min, x_max, half_height) in D: the shipped wake's
+DEFAULT_DOMAIN = (CylinderConfig.x_min, CylinderConfig.x_max, CylinderConfig.half_height)
+
+
+def _domain(domain: Sequence[float] | None) -> tuple[float, float, float] | None:
+    """None for the solver's default domain, else the (x_min, x_max, half_height) triple, checked."""
+    if domain is None:
+        return None
+    domain = tuple(float(d) for d in domain)
+    if len(domain) != 3:
+        raise ValueError(f"a domain is (x_min, x_max, half_height) in D, got {domain}")
+    return None if domain == DEFAULT_DOMAIN else domain
+
+
+def wake_path(re: float, data_dir: Path, diameter_cells: int = 32, domain: Sequence[float] | None = None) -> Path:
+    """Where the wake at `re` lives: the packaged file for Re = 400 at 32 cells per D in the default domain, else
+    ``<data_dir>/re<Re>_d<cells>.h5``, or ``<data_dir>/domain<x_min>_<x_max>_<half_height>/re<Re>_d<cells>.h5``
+    for another domain (so a taller domain at Re = 400 is generated, not mistaken for the shipped wake)."""
+    domain = _domain(domain)
+    if re == SHIPPED_RE and diameter_cells == 32 and domain is None:
         return default_dataset_path()
+    if domain is not None:
+        data_dir = Path(data_dir) / ("domain" + "_".join(f"{d:g}" for d in domain))
     return Path(data_dir) / f"re{re:g}_d{diameter_cells}.h5"
 
 
 def generate_command(re: float, out: Path, diameter_cells: int = 32, threads: int | None = None,
-                     extra: Sequence[str] = ()) -> list[str]:
+                     domain: Sequence[float] | None = None, extra: Sequence[str] = ()) -> list[str]:
     """The solver command that writes the wake at `re` to `out` (resumes from ``<out>.ckpt`` if interrupted)."""
     cmd = [sys.executable, "-m", "envs.flow.cfd", "--re", f"{re:g}", "--diameter-cells", str(diameter_cells),
            "--out", str(out)]
     if threads:
         cmd += ["--threads", str(threads)]
+    if (domain := _domain(domain)) is not None:
+        cmd += ["--domain", *(f"{d:g}" for d in domain)]
     return cmd + list(extra)
 
 
 def ensure_wake(re: float, data_dir: Path, diameter_cells: int = 32, threads: int | None = None,
-                extra: Sequence[str] = ()) -> Path:
-    """The wake at `re`, generated first if it is not there yet. Raises `RuntimeError` naming the command if the
-    solver fails (e.g. a wake that does not become periodic within its time limit)."""
-    path = wake_path(re, data_dir, diameter_cells)
+                domain: Sequence[float] | None = None, extra: Sequence[str] = ()) -> Path:
+    """The wake at `re` (in `domain`, default the solver's), generated first if it is not there yet. Raises
+    `RuntimeError` naming the command if the solver fails (e.g. a wake that does not become periodic within its
+    time limit)."""
+    path = wake_path(re, data_dir, diameter_cells, domain)
     if path.exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    cmd = generate_command(re, path, diameter_cells, threads, extra)
+    cmd = generate_command(re, path, diameter_cells, threads, domain, extra)
     print(" ".join(cmd[1:]), flush=True)
     rc = subprocess.run(cmd).returncode
     if rc != 0 or not path.exists():
