@@ -51,6 +51,9 @@ class SwimmerBatch:
         self.keeps_previous = any(s.uses_previous for s in self.sensors)
         self.obs_dim = sum(s.dim for s in self.sensors)
         self.labels = [lab for s in self.sensors for lab in s.labels]
+        #: each sensor's noise std (a number, a per-output tensor, or None without noise), built once
+        self._noise_std = [None if not s.noisy else s.noise if isinstance(s.noise, float)
+                           else torch.tensor(s.noise, device=self.device) for s in self.sensors]
         self.phase_period = self.flow.shedding_period
         #: a `FlowMixture`: each swimmer's member flow, drawn at reset (None for one flow)
         self.which = torch.zeros(n, dtype=torch.int64, device=self.device) if isinstance(flow, FlowMixture) else None
@@ -191,10 +194,9 @@ class SwimmerBatch:
             self.position, self.target, self.time, self.flow.channels, self.samples, self.previous_samples
         )
         parts = []
-        for s in self.sensors:
+        for s, std in zip(self.sensors, self._noise_std, strict=True):
             out = s.read(reading)
-            if s.noisy:
-                std = s.noise if isinstance(s.noise, float) else torch.tensor(s.noise, device=self.device)
+            if std is not None:
                 out = out + std * torch.randn(out.shape, generator=self.generator, device=self.device)
             parts.append(out)
         return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
