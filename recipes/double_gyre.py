@@ -26,6 +26,7 @@ from envs.navigation import CylinderNavigationEnv, task_preset, task_record
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.evaluation import evaluate
 from navrl.experiment.export import load_policy
+from navrl.experiment.figures import fig_trajectories
 from navrl.experiment.policies import naive_policy
 from navrl.experiment.published_results import DOUBLE_GYRE_PUBLISHED, DOUBLE_GYRE_TRANSFER
 from navrl.experiment.study import mean_std
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> dict:
     for group, res in results.items():
         med = sorted(res, key=lambda r: r.success_rate)[len(res) // 2]
         shown[group] = (med, f"({group}, median of {len(res)})" if len(res) > 1 else f"({group})")
-    fig = _trajectories(shown, env.flow, task)
+    fig = fig_trajectories(shown, env.flow, task, cols=len(shown), panel=(6.0, 3.6))
     fig.savefig(args.out / "trajectories.png", dpi=110)
     print(f"\n{'policy':10s} {'ours (mean ± std)':>20s} {'published':>14s} {'gap/std':>8s}")
     for group, r in table.items():
@@ -136,19 +137,6 @@ def naive_settings(seed: int, episodes: int = 4000) -> list[dict]:
                      "episodes": episodes, "success_rate": res.success_rate, **res.failure_breakdown()})
         print(f"naive, {label:36s} {100 * res.success_rate:6.2f} %", flush=True)
     return rows
-
-
-def _trajectories(shown, flow, task):
-    from envs.navigation.render import plot_trajectories, pyplot
-
-    plt = pyplot()
-    fig, axes = plt.subplots(1, len(shown), figsize=(6.0 * len(shown), 3.6), squeeze=False)
-    for ax, (group, (res, note)) in zip(axes[0], shown.items(), strict=True):
-        k = min(30, res.trajectories.shape[1])
-        plot_trajectories(flow, res.trajectories[:, :k].numpy(), res.success[:k].numpy(), res.target[:k].numpy(),
-                          0.0, task, ax=ax, title=f"{group}: {res.success_rate:.1%} success {note}")
-    fig.tight_layout()
-    return fig
 
 
 if __name__ == "__main__":

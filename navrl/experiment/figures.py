@@ -226,17 +226,18 @@ def fig_success_rates(table: dict[str, dict], task: str = "published") -> Figure
 
 
 def fig_trajectories(results: dict[str, tuple[EvaluationResult, str]], flow: FlowField,
-                     task: NavigationConfig) -> Figure:
-    """(c) 30 example trajectories per swimmer over the vorticity field, green success, red failure."""
+                     task: NavigationConfig, cols: int = 2, panel: tuple[float, float] = (6.4, 5.0)) -> Figure:
+    """(c) 30 example trajectories per swimmer (or any named group: a key that is not a swimmer is its own
+    label) over the flow's vorticity field, green success, red failure; `cols` panels a row of size `panel`."""
     plt = pyplot()
     n = len(results)
-    cols = min(n, 2)
+    cols = min(n, cols)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(6.4 * cols, 5.0 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(panel[0] * cols, panel[1] * rows), squeeze=False)
     for ax, (name, (res, note)) in zip(axes.flat, results.items(), strict=False):
         k = min(30, res.trajectories.shape[1])
         plot_trajectories(flow, res.trajectories[:, :k].numpy(), res.success[:k].numpy(), res.target[:k].numpy(),
-                          0.0, task, ax=ax, title=f"{LABELS[name]}: {res.success_rate:.1%} success {note}")
+                          0.0, task, ax=ax, title=f"{LABELS.get(name, name)}: {res.success_rate:.1%} success {note}")
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     fig.tight_layout()
