@@ -118,7 +118,7 @@ def test_a_flow_ablation_trains_and_evaluates_on_its_own_wake(tmp_path):
     export_policy(base / "policies" / "flow_blind_seed0.pt", make_actor_critic(2, 1).net, {}, "flow_blind",
                   task_preset("published"))
     twin = ABLATIONS["flow_blind_tall_domain_unchanged"]
-    assert not twin.trains
+    assert not twin.trains and {f"{s}_tall_domain_unchanged" for s in ("vorticity", "velocity")} <= set(ABLATIONS)
     rows = evaluate_ablation(twin, base, tmp_path / "out", episodes=64, data_dir=tmp_path / "wakes")
     same = evaluate_policy_file(base / "policies" / "flow_blind_seed0.pt", 64, task_preset("published"))
     assert rows[0]["success_rate"] == same.success_rate and rows[0]["timeout"] == same.failure_breakdown()["timeout"]

@@ -76,9 +76,9 @@ ABLATIONS = {a.name: a for a in (
     Ablation("flow_blind_tall_domain", "flow_blind", "the flow: our Re = 400 wake recomputed in a domain twice as "
              "tall (±16 D, blockage 3.1 %; ours ±8 D, 6.2 %), trained and evaluated on it",
              wake=(400.0, 32, (-8.0, 22.0, 16.0))),
-    Ablation("flow_blind_tall_domain_unchanged", "flow_blind", "evaluation only: the baseline's flow-blind policies "
-             "swum unchanged through the twice-as-tall-domain wake", wake=(400.0, 32, (-8.0, 22.0, 16.0)),
-             evaluation_only=True),
+    *(Ablation(f"{s}_tall_domain_unchanged", s, f"evaluation only: the baseline's {s.replace('_', '-')} policies "
+               "swum unchanged through the twice-as-tall-domain wake", wake=(400.0, 32, (-8.0, 22.0, 16.0)),
+               evaluation_only=True) for s in ("flow_blind", "vorticity", "velocity")),
     Ablation("vorticity_40k", "vorticity", "40,000 training episodes (ours 20,000)", ("--episodes", "40000")),
     *(Ablation(f"{s}_arrival_segment", s, "evaluation only: arrival judged along each step's segment (ours: at "
                "its end), the same trained policies and episodes", evaluate_task=(("arrival", "segment"),))
