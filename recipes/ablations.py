@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{a.swimmer} seed {r['seed']}: {100 * r['success_rate']:.2f} %")
             return 0
         extra = [x for x in args.reproduce_args if x != "--"]
-        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable, ~1 h on one core)
+        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable; 22 min, one core)
             a.flow_path(WAKES, generate=True)
         cmd = [sys.executable, str(ROOT / "recipes" / "reproduce.py"),
                *a.command(ROOT / "results" / "ablations" / a.name, WAKES), *extra]

@@ -62,6 +62,9 @@ class Ablation:
         return wake_path(re, data_dir, cells, domain)
 
 
+#: the Re = 400 wake at 32 cells per D in a domain twice as tall as the shipped one (±16 D: blockage 3.1 %)
+TALL_WAKE = (400.0, 32, (-8.0, 22.0, 16.0))
+
 #: the ablations the two studies call for (see docs/study.md, "Ablations"); each is run by
 #: ``python recipes/ablations.py run <name>`` and lands in results/ablations/<name>/
 ABLATIONS = {a.name: a for a in (
@@ -75,9 +78,9 @@ ABLATIONS = {a.name: a for a in (
              ("--set", "c_max=2.0")),
     Ablation("flow_blind_tall_domain", "flow_blind", "the flow: our Re = 400 wake recomputed in a domain twice as "
              "tall (±16 D, blockage 3.1 %; ours ±8 D, 6.2 %), trained and evaluated on it",
-             wake=(400.0, 32, (-8.0, 22.0, 16.0))),
+             wake=TALL_WAKE),
     *(Ablation(f"{s}_tall_domain_unchanged", s, f"evaluation only: the baseline's {s.replace('_', '-')} policies "
-               "swum unchanged through the twice-as-tall-domain wake", wake=(400.0, 32, (-8.0, 22.0, 16.0)),
+               "swum unchanged through the twice-as-tall-domain wake", wake=TALL_WAKE,
                evaluation_only=True) for s in ("flow_blind", "vorticity", "velocity")),
     Ablation("vorticity_40k", "vorticity", "40,000 training episodes (ours 20,000)", ("--episodes", "40000")),
     *(Ablation(f"{s}_arrival_segment", s, "evaluation only: arrival judged along each step's segment (ours: at "
