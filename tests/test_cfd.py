@@ -212,6 +212,9 @@ def test_policies_are_grouped_by_the_wakes_they_were_trained_on(tmp_path):
     assert trained_reynolds({"task": {}}) == (400.0,)  # policy files from before flows were recorded
     assert trained_reynolds({"task": {"flow": f"{re200}, cylinder_re400"}}) == (200.0, 400.0)
     assert trained_reynolds({"task": {"flow": "double_gyre"}}) is None
+    gone = tmp_path / "elsewhere" / "domain-16_40_8"  # trained on another machine: read from `wake_path`'s name
+    assert trained_reynolds({"task": {"flow": f"{gone}/re100_d32.h5,{gone}/re1000_d48.h5"}}) == (100.0, 1000.0)
+    assert trained_reynolds({"task": {"flow": f"{gone}/my_wake.h5"}}) is None
 
     root = Path(__file__).resolve().parents[1]
     policy = root / "results" / "study_published" / "policies" / "velocity_seed0.pt"

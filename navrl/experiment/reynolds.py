@@ -9,6 +9,7 @@ against their Re's 2-D reference, the lift's steadiness, blockage, periodicity a
 
 from __future__ import annotations
 
+import re as re_module
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -103,6 +104,10 @@ def validate_wake(path: Path) -> dict:
             "ok": all(c["passed"] is not False for c in checks)}
 
 
+#: the file name `wake_path` gives a generated wake
+_WAKE_NAME = re_module.compile(r"re(?P<re>\d+(?:\.\d+)?)_d\d+\.h5")
+
+
 @cache
 def _dataset_re(path: str) -> float | None:
     import h5py
@@ -115,7 +120,9 @@ def _dataset_re(path: str) -> float | None:
 def trained_reynolds(payload: dict) -> tuple[float, ...] | None:
     """The Reynolds numbers of the wakes a policy was trained on, from its file's task record: ``(400.0,)`` for the
     shipped wake (and for policy files from before flows were recorded), several for a mixture
-    (``--flow a.h5,b.h5,cylinder_re400``); None if a member is not a cylinder wake (the double gyre)."""
+    (``--flow a.h5,b.h5,cylinder_re400``); None if a member is not a cylinder wake (the double gyre). A member
+    file that is no longer there (a policy trained on another machine) is read from its name if `wake_path` gave
+    it (``re200_d32.h5``), else the policy counts as trained on another flow."""
     flow = payload.get("task", {}).get("flow") or "cylinder_re400"
     res = []
     for member in (m.strip() for m in str(flow).split(",") if m.strip()):
@@ -126,6 +133,8 @@ def trained_reynolds(payload: dict) -> tuple[float, ...] | None:
             if re is None:
                 return None
             res.append(re)
+        elif match := _WAKE_NAME.fullmatch(Path(member).name):  # moved or on another machine: `wake_path`'s name
+            res.append(float(match["re"]))
         else:
             return None
     return tuple(sorted(set(res)))
