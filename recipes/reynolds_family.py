@@ -4,6 +4,7 @@
                                                                     # on 2 cores), validate every wake
     python recipes/reynolds_family.py evaluate results/study_published/policies/velocity_seed*.pt
     python recipes/reynolds_family.py validate --re 200 --domain -8 22 16    # twice as tall (blockage 3.1 %)
+    python recipes/reynolds_family.py evaluate POLICIES --wake runs/wakes/re100_d32.h5 cylinder_re400   # given files
     OMP_NUM_THREADS=1 python recipes/reproduce.py --task published --swimmers velocity --out results/study_mixed_re \\
         --flow runs/wakes/re100_d32.h5,runs/wakes/re200_d32.h5,cylinder_re400   # one policy over the family
 
@@ -24,11 +25,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from navrl.experiment.reynolds import WAKE_FAMILY, ensure_wake, success_by_wake, validate_wake
+from navrl.experiment.reynolds import WAKE_FAMILY, ensure_wake, success_by_wake, validate_wake, wakes_from_files
 from navrl.experiment.study import mean_std
 
 
 def wakes(args: argparse.Namespace) -> dict[float, Path]:
+    if args.wake:  # explicit files (e.g. the wakes a mixture was trained on), each one's Re read from the file
+        try:
+            return wakes_from_files(args.wake)
+        except ValueError as err:
+            sys.exit(f"error: {err}")
     out = {}
     for re in args.re:
         try:
@@ -84,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--diameter-cells", type=int, default=32, help="solver cells per D (default %(default)s)")
     p.add_argument("--domain", type=float, nargs=3, default=None, metavar=("X_MIN", "X_MAX", "HALF_HEIGHT"),
                    help="the solver's domain in D, e.g. a taller one to measure blockage (default: the solver's)")
+    p.add_argument("--wake", nargs="+", default=None, metavar="FILE",
+                   help="these wake files instead of --re/--domain (each one's Re read from the file; "
+                        "cylinder_re400 is the shipped wake), e.g. the wakes a mixture was trained on")
     p.add_argument("--data-dir", type=Path, default=Path("runs/wakes"), help="where generated wakes go")
     p.add_argument("--episodes", type=int, default=2500, help="evaluate: episodes per policy and Re")
     p.add_argument("--task", default=None, help="evaluate: task preset (default: each policy's own)")

@@ -220,12 +220,35 @@ def test_policies_are_grouped_by_the_wakes_they_were_trained_on(tmp_path):
     policy = root / "results" / "study_published" / "policies" / "velocity_seed0.pt"
     out = tmp_path / "out"
     run = subprocess.run([sys.executable, str(root / "recipes" / "reynolds_family.py"), "evaluate", str(policy),
-                          "--re", "400", "--episodes", "16", "--out", str(out)], capture_output=True, text=True,
-                         cwd=tmp_path, timeout=300)
+                          "--wake", "cylinder_re400", str(re200), "--episodes", "16", "--out", str(out)],
+                         capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert run.returncode == 0, run.stderr
     rows = list(csv.DictReader(open(out / "success_vs_re.csv")))
-    assert [(r["trained_on_re"], r["re"], r["episodes"]) for r in rows] == [("400", "400.0", "16")]
-    assert 0 <= float(rows[0]["success_percent"]) <= 100 and (out / "success_vs_re.png").stat().st_size > 0
+    assert [(r["trained_on_re"], r["re"], r["episodes"], Path(r["flow"]).name) for r in rows] == [
+        ("400", "200.0", "16", "re200.h5"), ("400", "400.0", "16", "cylinder_re400.h5")]
+    assert all(0 <= float(r["success_percent"]) <= 100 for r in rows)
+    assert (out / "success_vs_re.png").stat().st_size > 0
+
+
+def test_wake_files_are_keyed_by_the_reynolds_number_they_record(tmp_path):
+    import shutil
+
+    import h5py
+
+    from envs.flow.field import default_dataset_path
+    from navrl.experiment.reynolds import wakes_from_files
+
+    assert wakes_from_files(["cylinder_re400"]) == {400.0: default_dataset_path()}
+    with pytest.raises(ValueError, match="no wake file"):
+        wakes_from_files([tmp_path / "missing.h5"])
+    with pytest.raises(ValueError, match="two wakes at Re = 400"):
+        wakes_from_files(["cylinder_re400", default_dataset_path()])
+    bare = tmp_path / "bare.h5"
+    shutil.copy(default_dataset_path(), bare)
+    with h5py.File(bare, "r+") as f:
+        del f.attrs["re"]
+    with pytest.raises(ValueError, match="records no Reynolds number"):
+        wakes_from_files([bare])
 
 
 def test_validating_another_dataset_draws_beside_it_not_over_the_docs_figure(tmp_path, monkeypatch, capsys):

@@ -26,7 +26,7 @@ from .export import load_policy, task_config
 
 __all__ = [
     "DEFAULT_DOMAIN", "WAKE_FAMILY", "ensure_wake", "generate_command", "success_by_wake", "trained_reynolds",
-    "validate_wake", "wake_path",
+    "validate_wake", "wake_path", "wakes_from_files",
 ]
 
 #: the Reynolds numbers of the family (the issue "Beyond one wake"); Re = 400 is the shipped wake
@@ -115,6 +115,23 @@ def _dataset_re(path: str) -> float | None:
     with h5py.File(path, "r") as f:
         re = f.attrs.get("re")
     return None if re is None else float(re)
+
+
+def wakes_from_files(files: Sequence[str | Path]) -> dict[float, Path]:
+    """{Re: path} for the given wake files, each one's Re read from its own attributes; ``cylinder_re400`` is the
+    shipped wake. Raises ValueError for a missing file, a file that records no Re, or two wakes at one Re."""
+    out: dict[float, Path] = {}
+    for f in files:
+        path = default_dataset_path() if str(f) == "cylinder_re400" else Path(f)
+        if not path.is_file():
+            raise ValueError(f"no wake file {path} (generate one with `python -m envs.flow.cfd --re RE --out {path}`)")
+        re = _dataset_re(str(path))
+        if re is None:
+            raise ValueError(f"{path} records no Reynolds number: not a wake from our solver")
+        if re in out:
+            raise ValueError(f"two wakes at Re = {re:g}: {out[re]} and {path}; give one per Re")
+        out[re] = path
+    return out
 
 
 def trained_reynolds(payload: dict) -> tuple[float, ...] | None:
