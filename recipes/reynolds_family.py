@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.command == "validate":
         report = {f"{re:g}": validate_wake(path) for re, path in found.items()}
-        missing = [f"{re:g}" for re in args.re if re not in found]
+        missing = [] if args.wake else [f"{re:g}" for re in args.re if re not in found]
         (args.out / "validation.json").write_text(json.dumps({"wakes": report, "not_generated": missing}, indent=2))
         print(f"\n{'Re':>6s} {'St':>8s} {'St ref':>8s} {'C_d':>7s} {'C_l':>7s}  checks")
         for re, v in report.items():

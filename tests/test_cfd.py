@@ -250,6 +250,17 @@ def test_wake_files_are_keyed_by_the_reynolds_number_they_record(tmp_path):
     with pytest.raises(ValueError, match="records no Reynolds number"):
         wakes_from_files([bare])
 
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]  # validating given files reports no other Re as missing
+    run = subprocess.run([sys.executable, str(root / "recipes" / "reynolds_family.py"), "validate", "--wake",
+                          "cylinder_re400", "--out", str(tmp_path / "v")], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr + run.stdout
+    report = json.loads((tmp_path / "v" / "validation.json").read_text())
+    assert list(report["wakes"]) == ["400"] and report["not_generated"] == []
+
 
 def test_validating_another_dataset_draws_beside_it_not_over_the_docs_figure(tmp_path, monkeypatch, capsys):
     import shutil
