@@ -31,8 +31,9 @@ __all__ = [
 
 #: the Reynolds numbers of the family (the issue "Beyond one wake"); Re = 400 is the shipped wake
 WAKE_FAMILY = (100.0, 200.0, 400.0, 1000.0)
-#: the shipped wake's Re
+#: the shipped wake's Re, and its name among the task's flows (`envs.navigation.flows.FLOWS`)
 SHIPPED_RE = 400.0
+SHIPPED_FLOW = "cylinder_re400"
 
 
 #: the solver's default domain (x_min, x_max, half_height) in D: the shipped wake's
@@ -122,7 +123,7 @@ def wakes_from_files(files: Sequence[str | Path]) -> dict[float, Path]:
     shipped wake. Raises ValueError for a missing file, a file that records no Re, or two wakes at one Re."""
     out: dict[float, Path] = {}
     for f in files:
-        path = default_dataset_path() if str(f) == "cylinder_re400" else Path(f)
+        path = default_dataset_path() if str(f) == SHIPPED_FLOW else Path(f)
         if not path.is_file():
             raise ValueError(f"no wake file {path} (generate one with `python -m envs.flow.cfd --re RE --out {path}`)")
         re = _dataset_re(str(path))
@@ -140,10 +141,10 @@ def trained_reynolds(payload: dict) -> tuple[float, ...] | None:
     (``--flow a.h5,b.h5,cylinder_re400``); None if a member is not a cylinder wake (the double gyre). A member
     file that is no longer there (a policy trained on another machine) is read from its name if `wake_path` gave
     it (``re200_d32.h5``), else the policy counts as trained on another flow."""
-    flow = payload.get("task", {}).get("flow") or "cylinder_re400"
+    flow = payload.get("task", {}).get("flow") or SHIPPED_FLOW
     res = []
     for member in (m.strip() for m in str(flow).split(",") if m.strip()):
-        if member == "cylinder_re400":
+        if member == SHIPPED_FLOW:
             res.append(SHIPPED_RE)
         elif Path(member).suffix in (".h5", ".hdf5") and Path(member).exists():
             re = _dataset_re(str(member))
