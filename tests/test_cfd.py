@@ -276,3 +276,21 @@ def test_validating_another_dataset_draws_beside_it_not_over_the_docs_figure(tmp
     assert (tmp_path / "data" / "mine_validation.png").stat().st_size > 0
     assert not (tmp_path / "docs").exists()
     assert "figure: " + str(tmp_path / "data" / "mine_validation.png") in capsys.readouterr().out
+
+
+def test_validation_as_json_writes_no_figure_unless_asked(tmp_path, monkeypatch, capsys):
+    import json
+    import shutil
+
+    from envs.flow.cfd.validate import main
+    from envs.flow.field import default_dataset_path
+
+    other = tmp_path / "mine.h5"
+    shutil.copy(default_dataset_path(), other)
+    monkeypatch.chdir(tmp_path)
+    main([str(other), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert out["figure"] is None and not list(tmp_path.glob("*.png"))
+    main([str(other), "--json", "--figure", str(tmp_path / "f.png")])
+    assert json.loads(capsys.readouterr().out)["figure"] == str(tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 0

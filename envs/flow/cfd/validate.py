@@ -140,11 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compare", default=None, help="a second dataset (e.g. another resolution) to compare with")
     p.add_argument("--figure", type=Path, default=None,
                    help="PNG to write (default: docs/figures/flow_validation.png for the packaged wake, "
-                        "<dataset>_validation.png beside any other dataset)")
+                        "<dataset>_validation.png beside any other dataset; with --json, none unless given)")
     p.add_argument("--json", action="store_true", help="print machine-readable results instead of a table")
     args = p.parse_args(argv)
 
-    if args.figure is None:  # another dataset's figure never replaces the shipped wake's in the docs
+    if args.figure is None and not args.json:  # another dataset's figure never replaces the shipped wake's in the docs
         args.figure = (Path("docs/figures/flow_validation.png") if args.path is None
                        else Path(args.path).with_name(Path(args.path).stem + "_validation.png"))
     flow, res, forces = report(args.path)
@@ -157,11 +157,12 @@ def main(argv: list[str] | None = None) -> int:
             "other_diameter_cells": other.get("diameter_cells"),
             **{f"{k}_change": res[k] / other[k] - 1 for k in ("strouhal", "cd_mean", "cl_amplitude") if k in other},
         }
-    plot(flow, forces, args.figure)
-    if args.json:
-        print(
-            json.dumps({"results": res, "checks": [r[0:1] + r[1:] for r in rows], "comparison": comparison}, indent=2)
-        )
+    if args.figure is not None:
+        plot(flow, forces, args.figure)
+    if args.json:  # machine-readable output writes no file of its own accord
+        figure = None if args.figure is None else str(args.figure)
+        print(json.dumps({"results": res, "checks": [r[0:1] + r[1:] for r in rows], "comparison": comparison,
+                          "figure": figure}, indent=2))
     else:
         print(f"dataset: {res['path']}")
         print(
