@@ -2,13 +2,15 @@
 
     OMP_NUM_THREADS=1 python recipes/noise_robustness.py results/study_published          # 12,500 episodes per point
     python recipes/noise_robustness.py results/study_published --episodes 2500 --out /tmp/noise   # quicker
-    python recipes/noise_robustness.py results/noise_trained/policies/*.pt --out results/noise/trained
+    python recipes/noise_robustness.py results/study_published/policies/velocity_seed*.pt results/study_noise0.1 \
+        --out results/noise/trained_sigma0.1        # exact-trained against noise-trained velocity swimmers
 
 Arguments are a study folder (its `policies/*.pt`) or policy files.  At each σ (`--sigmas`, default 0, 0.02, 0.05,
 0.1, 0.2, 0.5) every policy faces the same common evaluation episodes with noise N(0, (σ s_c)²) on each flow
 channel c, s_c = U∞ for u and v and the RMS vorticity for ω (`navrl.experiment.noise`).  Writes
 `<out>/noise_runs.csv` (one row per policy and σ), `noise_summary.csv` / `.json` (mean ± std over seeds) and
-`noise_robustness.png`, and prints the table.
+`noise_robustness.png`, and prints the table.  A swimmer trained with noise (`--sensor-noise σ`) is kept apart
+from one trained on exact sensors of the same set: its own curve, labelled with its training σ.
 """
 
 from __future__ import annotations
@@ -75,19 +77,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "noise_runs.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["swimmer", "seed", "sigma", "success_percent", "episodes", "timeout_percent", "exit_percent",
-                    "collision_percent", "policy"])
+        w.writerow(["swimmer", "trained_sigma", "seed", "sigma", "success_percent", "episodes", "timeout_percent",
+                    "exit_percent", "collision_percent", "policy"])
         for r in rows:
             o = r["outcomes"]
-            w.writerow([r["swimmer"], r["seed"], r["sigma"], f"{100 * r['success_rate']:.3f}", r["episodes"],
+            w.writerow([r["swimmer"], r["trained_sigma"], r["seed"], r["sigma"], f"{100 * r['success_rate']:.3f}",
+                        r["episodes"],
                         f"{100 * o['timeout']:.2f}", f"{100 * o['exit']:.2f}", f"{100 * o['collision']:.2f}",
                         r["policy"]])
     with open(out / "noise_summary.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["swimmer", "sigma", "runs", "success_mean_percent", "success_std_percent", "mean_curve_monotone",
-                    "every_seed_monotone"])
+        w.writerow(["swimmer", "trained_sigma", "sigma", "runs", "success_mean_percent", "success_std_percent",
+                    "mean_curve_monotone", "every_seed_monotone"])
         for r in summary:
-            w.writerow([r["swimmer"], r["sigma"], r["runs"], f"{r['success_mean_percent']:.2f}",
+            w.writerow([r["swimmer"], r["trained_sigma"], r["sigma"], r["runs"], f"{r['success_mean_percent']:.2f}",
                         "" if r["success_std_percent"] is None else f"{r['success_std_percent']:.2f}",
                         r["mean_curve_monotone"], r["every_seed_monotone"]])
     command = ["recipes/noise_robustness.py", *(sys.argv[1:] if argv is None else argv)]
@@ -97,10 +100,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     fig_noise_robustness(summary, f"{args.episodes:,} episodes per point; sources: "
                                   f"{', '.join(str(s) for s in args.sources)}").savefig(
         out / "noise_robustness.png", dpi=110)
-    print(f"\n{'swimmer':12s} {'sigma':>6s} {'success (mean ± std over seeds)':>32s}  monotone")
+    width = max(12, *(len(r["label"]) for r in summary))
+    print(f"\n{'swimmer':{width}s} {'sigma':>6s} {'success (mean ± std over seeds)':>32s}  monotone")
     for r in summary:
         std = "" if r["success_std_percent"] is None else f" ± {r['success_std_percent']:.1f}"
-        print(f"{r['swimmer']:12s} {r['sigma']:6.2f} {r['success_mean_percent']:27.1f}{std:>6s} %  "
+        print(f"{r['label']:{width}s} {r['sigma']:6.2f} {r['success_mean_percent']:27.1f}{std:>6s} %  "
               f"{'yes' if r['mean_curve_monotone'] else 'NO'}")
     print(f"wrote {out}/noise_runs.csv, noise_summary.csv, noise_summary.json, noise_robustness.png "
           f"({wall / 60:.1f} min)")

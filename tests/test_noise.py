@@ -92,3 +92,55 @@ def test_training_with_noise_builds_noisy_collection_envs():
     assert all(not s.noisy for s in make_env("vorticity", 4, 0, task="published").base_env.sensors)
     gyre = task_of(dataclasses.replace(cfg, task="letter", flow="double_gyre"))
     assert gyre.flow == "double_gyre" and gyre.success_radius == pytest.approx(1 / 12)  # the letter's geometry
+
+
+def test_a_noise_trained_swimmer_is_kept_apart_from_an_exact_trained_one(tmp_path):
+    import json
+
+    from navrl.experiment.noise import trained_noise
+
+    torch.manual_seed(0)
+    env = CylinderNavigationEnv(1, sensors="velocity", task="published")
+    net = make_actor_critic(4, 1).net
+    exact = export_policy(tmp_path / "exact" / "velocity_seed0.pt", net, {}, "velocity", env.config)
+    noisy = export_policy(tmp_path / "noisy" / "velocity_seed0.pt", net, {}, "velocity", env.config,
+                          sensor_noise=0.1)
+    rows = noise_sweep([exact, noisy], (0.0, 0.2), episodes=32, batch=32, progress=False, cache=tmp_path / "c")
+    assert [r["trained_sigma"] for r in rows] == [0.0, 0.0, 0.1, 0.1]
+    summary = summarize_sweep(rows)
+    assert [(s["label"], s["sigma"]) for s in summary] == [
+        ("velocity", 0.0), ("velocity", 0.2), ("velocity, trained at σ 0.1", 0.0), ("velocity, trained at σ 0.1", 0.2)]
+    assert all(s["runs"] == 1 for s in summary)  # one seed each, not two seeds of one swimmer
+    again = noise_sweep([exact, noisy], (0.0, 0.2), episodes=32, batch=32, progress=False, cache=tmp_path / "c")
+    assert [r["trained_sigma"] for r in again] == [0.0, 0.0, 0.1, 0.1]  # read back from the cache, still apart
+
+    # a policy file from before the record existed: its study's config says how it was trained
+    payload = {"sensors": "velocity"}
+    study = tmp_path / "study_noise"
+    (study / "policies").mkdir(parents=True)
+    assert trained_noise(study / "policies" / "velocity_seed0.pt", payload) == 0.0
+    (study / "summary.json").write_text(json.dumps({"study": {"config": {"sensor_noise": 0.1}}}))
+    assert trained_noise(study / "policies" / "velocity_seed0.pt", payload) == 0.1
+    run = tmp_path / "runs" / "velocity_seed0"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"sensor_noise": 0.05}))
+    assert trained_noise(run / "policy.pt", payload) == 0.05
+    assert trained_noise(run / "policy.pt", {"sensor_noise": 0.2}) == 0.2  # the file's own record comes first
+
+
+def test_a_run_trained_with_noise_records_it_in_its_policy_and_checkpoint(tmp_path):
+    from navrl.experiment.checkpoint import load_checkpoint
+    from navrl.experiment.config import SwimmerConfig
+    from navrl.experiment.noise import trained_noise
+    from navrl.experiment.single_run import train
+
+    cfg = SwimmerConfig(sensors="velocity", task="published", sensor_noise=0.1, out_dir=str(tmp_path), episodes=24,
+                        workers=0, envs_per_worker=8, frames_per_batch=64, warmup_frames=128, batch_size=32,
+                        memory_size=1024, eval_every=1000, eval_episodes=8, final_eval_episodes=8,
+                        checkpoint_every=1000, compile=False, progress=False)
+    train(cfg)
+    run = tmp_path / cfg.run_name
+    for name in ("policy.pt", "checkpoint.pt"):
+        assert load_checkpoint(run / name)["policy"]["sensor_noise"] == 0.1, name
+    payload = load_checkpoint(run / "policy.pt")["policy"]
+    assert trained_noise(run / "policy.pt", payload) == 0.1

@@ -17,22 +17,26 @@ from navrl.vracer.networks import ActorCriticNet, make_actor_critic
 from .checkpoint import load_checkpoint, save_checkpoint
 
 
-def policy_payload(net: ActorCriticNet, net_kwargs: dict, sensors: str, config: NavigationConfig) -> dict:
-    """The part of a checkpoint that defines the policy (also embedded in training checkpoints)."""
+def policy_payload(net: ActorCriticNet, net_kwargs: dict, sensors: str, config: NavigationConfig,
+                   sensor_noise: float = 0.0) -> dict:
+    """The part of a checkpoint that defines the policy (also embedded in training checkpoints).  `sensor_noise`
+    records the σ its flow sensors were trained with (`SwimmerConfig.sensor_noise`), so that a noise sweep can tell
+    a noise-trained swimmer from an exact-trained one; the policy itself does not use it."""
     return {
         "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
         "net_kwargs": {"obs_dim": net.obs_dim, "action_dim": net.action_dim, **net_kwargs},
         "sensors": sensors,
         "task": task_numbers(config),
         "task_name": task_name(config),  # "letter", "published" or "custom": which task the policy learned
+        "sensor_noise": float(sensor_noise),
     }
 
 
 def export_policy(path: str | Path, net: ActorCriticNet, net_kwargs: dict, sensors: str,
-                  config: NavigationConfig, extra: dict | None = None) -> Path:
+                  config: NavigationConfig, extra: dict | None = None, sensor_noise: float = 0.0) -> Path:
     """Write the small policy file (kilobytes) that `load_policy` and `recipes/evaluate.py` read."""
-    return save_checkpoint(path, {"policy": policy_payload(net, net_kwargs, sensors, config), **(extra or {})},
-                           kind="policy")
+    payload = policy_payload(net, net_kwargs, sensors, config, sensor_noise)
+    return save_checkpoint(path, {"policy": payload, **(extra or {})}, kind="policy")
 
 
 def task_config(payload: dict) -> NavigationConfig:

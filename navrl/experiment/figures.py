@@ -390,17 +390,25 @@ def fig_noise_robustness(summary: list[dict], title: str = "") -> Figure:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     colors = {"flow_blind": "#7570b3", "vorticity": "#e6ab02", "velocity": "#1b9e77"}
-    for i, swimmer in enumerate(dict.fromkeys(r["swimmer"] for r in summary)):
-        rows = sorted((r for r in summary if r["swimmer"] == swimmer), key=lambda r: r["sigma"])
+    groups = dict.fromkeys((r["swimmer"], r.get("trained_sigma", 0.0)) for r in summary)
+    for i, (swimmer, trained) in enumerate(groups):
+        rows = sorted((r for r in summary if (r["swimmer"], r.get("trained_sigma", 0.0)) == (swimmer, trained)),
+                      key=lambda r: r["sigma"])
         sig = np.array([r["sigma"] for r in rows])
         mean = np.array([r["success_mean_percent"] for r in rows])
         std = np.array([r["success_std_percent"] or 0.0 for r in rows])
         c = colors.get(swimmer, plt.get_cmap("tab10").colors[i % 10])
+        if trained:  # a noise-trained swimmer: its sensor set's colour, darker, dashed, its training σ marked
+            from matplotlib.colors import to_rgb
+
+            c = tuple(0.55 * np.asarray(to_rgb(c)))
+            ax.axvline(trained, color=c, lw=0.8, ls=":", alpha=0.7)
+        style = "s--" if trained else "o-"
         for seed_curve in np.array([r["per_seed_percent"] for r in rows]).T:
-            ax.plot(sig, seed_curve, "-", lw=0.6, color=c, alpha=0.5)
+            ax.plot(sig, seed_curve, style[1:], lw=0.6, color=c, alpha=0.5)
         ax.fill_between(sig, mean - std, mean + std, color=c, alpha=0.18)
-        ax.plot(sig, mean, "o-", lw=1.8, ms=4, color=c,
-                label=f"{LABELS.get(swimmer, swimmer)} ({rows[0]['runs']} seeds)")
+        name = LABELS.get(swimmer, swimmer) + (f", trained at σ = {trained:g}" if trained else "")
+        ax.plot(sig, mean, style, lw=1.8, ms=4, color=c, label=f"{name} ({rows[0]['runs']} seeds)")
     ax.set_xscale("symlog", linthresh=0.02)
     ax.set_xlabel("noise σ (× U∞ on u, v; × RMS ω on ω)")
     ax.set_ylabel("success (%)")

@@ -5,7 +5,10 @@ drawn once at σ = 0 with the common seed, then given to every level), its flow 
 N(0, (σ s_c)²) for each channel c, where s_c is the flow's scale of that channel
 (`envs.navigation.flows.channel_scales` over the task's area: U∞ for u and v, the RMS vorticity for ω). Δx, Δy
 stay exact, so a flow-blind swimmer is unaffected by construction: it is evaluated once and its row repeated,
-marked ``noise_free_sensors``.  A curve is called monotone when success never rises by more than its binomial
+marked ``noise_free_sensors``.  Each row also carries ``trained_sigma``, the σ the policy was trained with
+(`trained_noise`), and the summary keeps an exact-trained and a noise-trained swimmer of one sensor set apart
+(``label``: ``velocity`` and ``velocity, trained at σ 0.1``), so one sweep answers whether training with noise buys
+robustness.  A curve is called monotone when success never rises by more than its binomial
 standard error between consecutive levels (more noise should not help).
 """
 
@@ -27,7 +30,7 @@ from .evaluation import evaluate
 from .export import load_policy, task_config
 from .study import mean_std
 
-__all__ = ["NOISE_LEVELS", "monotone", "noise_sweep", "summarize_sweep"]
+__all__ = ["NOISE_LEVELS", "monotone", "noise_sweep", "summarize_sweep", "sweep_label", "trained_noise"]
 
 #: the noise levels σ of the sweep (× each channel's scale)
 NOISE_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.5)
@@ -37,6 +40,28 @@ def _swimmer_seed(path: Path, payload: dict) -> tuple[str, str]:
     stem = path.stem
     seed = stem.rsplit("_seed", 1)[1] if "_seed" in stem else ""
     return payload["sensors"], seed
+
+
+def trained_noise(path: str | Path, payload: dict) -> float:
+    """The σ a policy's flow sensors were trained with: the policy file's own record (``sensor_noise``, written since
+    it was added), else the run's ``config.json`` beside a run's ``policy.pt``, else the config of the study whose
+    ``policies/`` folder holds the file (``summary.json``), else 0 (files from before training with noise existed)."""
+    if "sensor_noise" in payload:
+        return float(payload["sensor_noise"])
+    path = Path(path)
+    for source, key in ((path.parent / "config.json", None), (path.parent.parent / "summary.json", "study")):
+        if source.is_file():
+            try:
+                data = json.loads(source.read_text())
+                return float((data[key]["config"] if key else data).get("sensor_noise", 0.0))
+            except (ValueError, KeyError, TypeError, AttributeError):
+                continue
+    return 0.0
+
+
+def sweep_label(swimmer: str, trained_sigma: float) -> str:
+    """How a swimmer is named in the summary and the figure: its sensor set, and its training noise if any."""
+    return swimmer if not trained_sigma else f"{swimmer}, trained at σ {trained_sigma:g}"
 
 
 def noise_sweep(
@@ -63,9 +88,10 @@ def noise_sweep(
     for path in map(Path, policies):
         module, payload = load_policy(path)
         config = task if task is not None else task_config(payload)
+        trained = trained_noise(path, payload)  # a property of the file, so also set on rows read back
         keys = {sigma: _cache_file(cache, path, sigma, episodes, seed, config) for sigma in sigmas}
         if cache is not None and all(k.exists() for k in keys.values()):
-            rows += [json.loads(keys[sigma].read_text()) for sigma in sigmas]
+            rows += [{**json.loads(keys[sigma].read_text()), "trained_sigma": trained} for sigma in sigmas]
             bar.update(len(sigmas))
             continue
         swimmer, run_seed = _swimmer_seed(path, payload)
@@ -85,7 +111,7 @@ def noise_sweep(
             rows.append({"policy": str(path), "swimmer": swimmer, "seed": run_seed, "sigma": float(sigma),
                          "episodes": res.episodes, "success_rate": res.success_rate,
                          "outcomes": res.failure_breakdown(), "noise_std": used,
-                         "noise_free_sensors": not senses_flow})
+                         "noise_free_sensors": not senses_flow, "trained_sigma": trained})
             if cache is not None:
                 keys[sigma].parent.mkdir(parents=True, exist_ok=True)
                 keys[sigma].write_text(json.dumps(rows[-1]))
@@ -113,14 +139,15 @@ def monotone(points: Sequence[tuple[float, float]], episodes: int) -> bool:
 
 
 def summarize_sweep(rows: Sequence[dict]) -> list[dict]:
-    """Per (swimmer, σ): the mean ± std over seeds of the success (percent), the seeds' values, and whether each
-    seed's curve and the mean curve are monotone."""
-    by: dict[str, dict[float, list[tuple[str, float, int]]]] = {}
+    """Per (swimmer, training σ, σ): the mean ± std over seeds of the success (percent), the seeds' values, and
+    whether each seed's curve and the mean curve are monotone.  Rows measured before ``trained_sigma`` existed
+    count as exact-trained."""
+    by: dict[tuple[str, float], dict[float, list[tuple[str, float, int]]]] = {}
     for r in rows:
-        by.setdefault(r["swimmer"], {}).setdefault(r["sigma"], []).append((r["seed"], r["success_rate"],
-                                                                            r["episodes"]))
+        group = (r["swimmer"], float(r.get("trained_sigma", 0.0)))
+        by.setdefault(group, {}).setdefault(r["sigma"], []).append((r["seed"], r["success_rate"], r["episodes"]))
     out = []
-    for swimmer, levels in by.items():
+    for (swimmer, trained), levels in by.items():
         seeds = sorted({s for vals in levels.values() for s, _, _ in vals})
         per_seed = {s: [(sig, v) for sig, vals in levels.items() for ss, v, _ in vals if ss == s] for s in seeds}
         episodes = min(e for vals in levels.values() for _, _, e in vals)
@@ -130,7 +157,8 @@ def summarize_sweep(rows: Sequence[dict]) -> list[dict]:
         for sigma in sorted(levels):
             values = [100 * v for _, v, _ in levels[sigma]]
             m, s = mean_std(values)
-            out.append({"swimmer": swimmer, "sigma": sigma, "runs": len(values), "success_mean_percent": m,
+            out.append({"swimmer": swimmer, "trained_sigma": trained, "label": sweep_label(swimmer, trained),
+                        "sigma": sigma, "runs": len(values), "success_mean_percent": m,
                         "success_std_percent": s, "per_seed_percent": values, "mean_curve_monotone": mean_monotone,
                         "every_seed_monotone": seeds_monotone})
     return out

@@ -212,8 +212,9 @@ class Run:
             raise self.stopped(f"non-finite weights ({', '.join(bad)}) after {steps} gradient steps, not saved")
         try:
             save_checkpoint(self.ckpt_path, {
-                "policy": policy_payload(net, cfg.net_kwargs(), cfg.sensors, self.task), "trainer": learner_state,
-                "record": self.record.state_dict(), "rng": rng, "resumes": self.resumes, "config": asdict(cfg),
+                "policy": policy_payload(net, cfg.net_kwargs(), cfg.sensors, self.task, cfg.sensor_noise),
+                "trainer": learner_state, "record": self.record.state_dict(), "rng": rng, "resumes": self.resumes,
+                "config": asdict(cfg),
                 **extra,
             }, kind="training")
         except OSError as err:
@@ -234,7 +235,7 @@ class Run:
         cfg, task = self.cfg, self.task
         wall = time.perf_counter() - self.t0
         save()
-        export_policy(self.dir / "policy.pt", net, cfg.net_kwargs(), cfg.sensors, task)
+        export_policy(self.dir / "policy.pt", net, cfg.net_kwargs(), cfg.sensors, task, sensor_noise=cfg.sensor_noise)
         env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
         res = evaluate(env, policy, cfg.final_eval_episodes, seed=EVAL_SEED)
         returns = self.record.column("returns")
