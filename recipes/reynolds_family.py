@@ -71,6 +71,7 @@ def fig_success_vs_re(rows: list[dict]):
         ax.errorbar(res, [m for m, _ in stats], yerr=[s or 0 for _, s in stats], fmt="o-", color=c, capsize=4,
                     label=trained_label(swimmer, trained_on))
     ax.set_xscale("log")
+    ax.minorticks_off()  # only the Re measured are labelled
     ax.set_xticks(sorted({r["re"] for r in rows}), [f"{re:g}" for re in sorted({r["re"] for r in rows})])
     ax.axvline(400, color="0.6", ls=":", lw=0.8)
     ax.set_xlabel("Reynolds number of the wake swum through")
