@@ -193,6 +193,32 @@ def test_wake_family_paths_commands_and_the_shipped_wake_validates(tmp_path):
     assert v["ok"] and v["results"]["re"] == 400 and {c["quantity"] for c in v["checks"]} >= {"St", "mean C_d"}
 
 
+def test_the_family_is_generated_in_its_own_domain_except_the_shipped_wake(tmp_path):
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    from envs.flow.field import default_dataset_path
+    from navrl.experiment.reynolds import FAMILY_DOMAIN, family_domain, wake_path
+
+    assert family_domain(200.0) == FAMILY_DOMAIN == (-16.0, 22.0, 16.0)
+    assert family_domain(400.0) is None  # the shipped wake
+    assert family_domain(400.0, (-16, 22, 16)) == FAMILY_DOMAIN and family_domain(200.0, (-8, 22, 8)) is None
+    assert wake_path(100.0, tmp_path, domain=family_domain(100.0)) == tmp_path / "domain-16_22_16" / "re100_d32.h5"
+    # the recipe looks for (and would generate) Re = 200 there by default: a file put there is the one it validates
+    member = tmp_path / "domain-16_22_16" / "re200_d32.h5"
+    member.parent.mkdir()
+    shutil.copy(default_dataset_path(), member)
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, str(root / "recipes" / "reynolds_family.py"), "validate", "--re", "200",
+                          "400", "--data-dir", str(tmp_path), "--out", str(tmp_path / "v")],
+                         capture_output=True, text=True, timeout=300)
+    report = json.loads((tmp_path / "v" / "validation.json").read_text())
+    assert report["wakes"]["200"]["path"] == str(member), run.stderr
+    assert report["wakes"]["400"]["path"] == str(default_dataset_path())
+
+
 def test_policies_are_grouped_by_the_wakes_they_were_trained_on(tmp_path):
     """`reynolds_family.py evaluate` labels each curve with the Re its policies learned (a mixture has several)."""
     import csv

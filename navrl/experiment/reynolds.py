@@ -25,8 +25,8 @@ from .evaluation import evaluate
 from .export import load_policy, task_config
 
 __all__ = [
-    "DEFAULT_DOMAIN", "WAKE_FAMILY", "ensure_wake", "generate_command", "success_by_wake", "trained_reynolds",
-    "validate_wake", "wake_path", "wakes_from_files",
+    "DEFAULT_DOMAIN", "FAMILY_DOMAIN", "WAKE_FAMILY", "ensure_wake", "family_domain", "generate_command",
+    "success_by_wake", "trained_reynolds", "validate_wake", "wake_path", "wakes_from_files",
 ]
 
 #: the Reynolds numbers of the family (the issue "Beyond one wake"); Re = 400 is the shipped wake
@@ -38,6 +38,19 @@ SHIPPED_FLOW = "cylinder_re400"
 
 #: the solver's default domain (x_min, x_max, half_height) in D: the shipped wake's
 DEFAULT_DOMAIN = (CylinderConfig.x_min, CylinderConfig.x_max, CylinderConfig.half_height)
+#: the domain the family's generated wakes come from: the inlet 16 D upstream and the walls at ±16 D. In the
+#: solver's default domain Re = 100 and 200 shed 5.5 % and 3.4 % faster than the 2-D reference (outside the 3 %
+#: band); here 2.2 % and 1.0 % (docs/study.md, "A family of wakes": the inlet and the walls act together)
+FAMILY_DOMAIN = (-16.0, 22.0, 16.0)
+
+
+def family_domain(re: float, domain: Sequence[float] | None = None) -> tuple[float, float, float] | None:
+    """The domain of the family's wake at `re`: `domain` when one is given; else the shipped wake's (None) at
+    Re = 400, which passes its validation there and on which every other result was measured; else
+    `FAMILY_DOMAIN`."""
+    if domain is not None:
+        return _domain(domain)
+    return None if re == SHIPPED_RE else FAMILY_DOMAIN
 
 
 def _domain(domain: Sequence[float] | None) -> tuple[float, float, float] | None:
