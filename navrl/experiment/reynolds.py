@@ -40,7 +40,8 @@ SHIPPED_FLOW = "cylinder_re400"
 DEFAULT_DOMAIN = (CylinderConfig.x_min, CylinderConfig.x_max, CylinderConfig.half_height)
 #: the domain the family's generated wakes come from: the inlet 16 D upstream and the walls at ±16 D. In the
 #: solver's default domain Re = 100 and 200 shed 5.5 % and 3.4 % faster than the 2-D reference (outside the 3 %
-#: band); here 2.2 % and 1.0 % (docs/study.md, "A family of wakes": the inlet and the walls act together)
+#: band); here 2.2 % and 1.0 % (docs/study.md, "A family of wakes": the inlet and the walls act together).
+#: Re = 1000 sheds 3.1 % slow here (0.1 % outside the band; −2.0 % in the solver's domain), probably resolution
 FAMILY_DOMAIN = (-16.0, 22.0, 16.0)
 
 
