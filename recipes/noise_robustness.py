@@ -97,8 +97,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     (out / "noise_summary.json").write_text(json.dumps(
         {"command": command, "episodes_per_point": args.episodes, "seed": args.seed, "wall_seconds": wall,
          "summary": summary, "runs": rows}, indent=2))
-    fig_noise_robustness(summary, f"{args.episodes:,} episodes per point; sources: "
-                                  f"{', '.join(str(s) for s in args.sources)}").savefig(
+    folders = ", ".join(dict.fromkeys(str(f.parent) for f in files))  # not every file: a glob can be long
+    fig_noise_robustness(summary, f"{args.episodes:,} episodes per point; {len(files)} policies from "
+                                  f"{folders}").savefig(
         out / "noise_robustness.png", dpi=110)
     width = max(12, *(len(r["label"]) for r in summary))
     print(f"\n{'swimmer':{width}s} {'sigma':>6s} {'success (mean ± std over seeds)':>32s}  monotone")
