@@ -75,7 +75,8 @@ def test_the_sweep_reads_its_cache_back(tmp_path):
     for f in (tmp_path / "cache").glob("*sigma0.1_*.json"):  # a cached row is read, not measured again
         f.write_text(f.read_text().replace('"success_rate": ', '"success_rate": 0.0, "was": '))
     again = noise_sweep([path], (0.0, 0.1), episodes=32, batch=32, progress=False, cache=tmp_path / "cache")
-    assert again[0] == first[0] and again[1]["success_rate"] == 0.0
+    assert not first[0]["from_cache"] and again[0]["from_cache"]
+    assert {**again[0], "from_cache": False} == first[0] and again[1]["success_rate"] == 0.0
 
 
 def test_training_with_noise_builds_noisy_collection_envs():

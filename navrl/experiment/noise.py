@@ -78,7 +78,8 @@ def noise_sweep(
 
     `task` defaults to each policy's own; the flow is loaded once per policy (its sensors' channels). With `cache`,
     every row is also written there as it is measured and read back instead of measured again (a stopped sweep
-    continues where it stopped; the key holds the policy, σ, episodes, seed and task)."""
+    continues where it stopped; the key holds the policy, σ, episodes, seed and task; such rows are marked
+    ``from_cache``)."""
     if not policies:
         raise ValueError("no policy files given")
     if episodes < 1 or not sigmas or any(s < 0 for s in sigmas):
@@ -91,7 +92,8 @@ def noise_sweep(
         trained = trained_noise(path, payload)  # a property of the file, so also set on rows read back
         keys = {sigma: _cache_file(cache, path, sigma, episodes, seed, config) for sigma in sigmas}
         if cache is not None and all(k.exists() for k in keys.values()):
-            rows += [{**json.loads(keys[sigma].read_text()), "trained_sigma": trained} for sigma in sigmas]
+            rows += [{**json.loads(keys[sigma].read_text()), "trained_sigma": trained, "from_cache": True}
+                     for sigma in sigmas]
             bar.update(len(sigmas))
             continue
         swimmer, run_seed = _swimmer_seed(path, payload)
@@ -111,7 +113,7 @@ def noise_sweep(
             rows.append({"policy": str(path), "swimmer": swimmer, "seed": run_seed, "sigma": float(sigma),
                          "episodes": res.episodes, "success_rate": res.success_rate,
                          "outcomes": res.failure_breakdown(), "noise_std": used,
-                         "noise_free_sensors": not senses_flow, "trained_sigma": trained})
+                         "noise_free_sensors": not senses_flow, "trained_sigma": trained, "from_cache": False})
             if cache is not None:
                 keys[sigma].parent.mkdir(parents=True, exist_ok=True)
                 keys[sigma].write_text(json.dumps(rows[-1]))
