@@ -93,10 +93,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
             w.writerow([r["swimmer"], r["trained_sigma"], r["sigma"], r["runs"], f"{r['success_mean_percent']:.2f}",
                         "" if r["success_std_percent"] is None else f"{r['success_std_percent']:.2f}",
                         r["mean_curve_monotone"], r["every_seed_monotone"]])
+    cached = sum(bool(r.get("from_cache")) for r in rows)  # their time is an earlier run's
     command = ["recipes/noise_robustness.py", *(sys.argv[1:] if argv is None else argv)]
     (out / "noise_summary.json").write_text(json.dumps(
         {"command": command, "episodes_per_point": args.episodes, "seed": args.seed, "wall_seconds": wall,
-         "points_read_from_cache": sum(bool(r.get("from_cache")) for r in rows),  # their time is an earlier run's
+         "points_read_from_cache": cached,
          "summary": summary, "runs": rows}, indent=2))
     folders = ", ".join(dict.fromkeys(str(f.parent) for f in files))  # not every file: a glob can be long
     fig_noise_robustness(summary, f"{args.episodes:,} episodes per point; {len(files)} policies from "
@@ -108,7 +109,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
         std = "" if r["success_std_percent"] is None else f" ± {r['success_std_percent']:.1f}"
         print(f"{r['label']:{width}s} {r['sigma']:6.2f} {r['success_mean_percent']:27.1f}{std:>6s} %  "
               f"{'yes' if r['mean_curve_monotone'] else 'NO'}")
-    cached = sum(bool(r.get("from_cache")) for r in rows)
     print(f"wrote {out}/noise_runs.csv, noise_summary.csv, noise_summary.json, noise_robustness.png "
           f"({wall / 60:.1f} min" + (f"; {cached} of {len(rows)} points read from {args.cache or out / 'cache'})"
                                      if cached else ")"))

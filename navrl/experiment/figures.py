@@ -390,10 +390,9 @@ def fig_noise_robustness(summary: list[dict], title: str = "") -> Figure:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     colors = {"flow_blind": "#7570b3", "vorticity": "#e6ab02", "velocity": "#1b9e77"}
-    groups = dict.fromkeys((r["swimmer"], r.get("trained_sigma", 0.0)) for r in summary)
-    for i, (swimmer, trained) in enumerate(groups):
-        rows = sorted((r for r in summary if (r["swimmer"], r.get("trained_sigma", 0.0)) == (swimmer, trained)),
-                      key=lambda r: r["sigma"])
+    for i, label in enumerate(dict.fromkeys(r["label"] for r in summary)):  # `summarize_sweep`'s groups
+        rows = sorted((r for r in summary if r["label"] == label), key=lambda r: r["sigma"])
+        swimmer, trained = rows[0]["swimmer"], rows[0]["trained_sigma"]
         sig = np.array([r["sigma"] for r in rows])
         mean = np.array([r["success_mean_percent"] for r in rows])
         std = np.array([r["success_std_percent"] or 0.0 for r in rows])
