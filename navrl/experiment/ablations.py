@@ -86,6 +86,11 @@ ABLATIONS = {a.name: a for a in (
     *(Ablation(f"{s}_arrival_segment", s, "evaluation only: arrival judged along each step's segment (ours: at "
                "its end), the same trained policies and episodes", evaluate_task=(("arrival", "segment"),))
       for s in ("flow_blind", "vorticity", "velocity")),
+    # the discount (issue 29): with gamma < 1 the progress term is no longer a difference of potentials, so it
+    # rewards greedy progress; at gamma = 1 the letter's eq. 4 holds (the return is -T_f plus a constant)
+    *(Ablation(f"{s}_gamma{g}", s, f"discount gamma = {g} (ours 0.995), all else ours", ("--set", f"gamma={g}"))
+      for g in ("1", "0.999") for s in ("flow_blind", "vorticity")),
+    Ablation("velocity_gamma1", "velocity", "discount gamma = 1 (ours 0.995), all else ours", ("--set", "gamma=1")),
 )}
 
 
