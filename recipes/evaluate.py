@@ -5,8 +5,9 @@
     python recipes/evaluate.py --policy naive --episodes 12500 --task published   # success within D/6
     python recipes/evaluate.py CHECKPOINT --json out.json --png paths.png
 
-Prints success rate, how the failures ended and trip-time statistics; writes a JSON summary and a PNG of
-example trajectories over the vorticity field. The evaluation seed is fixed (distinct from training seeds), so
+Prints success rate, how the failures ended (which edge each exit crosses and where along it, where timed-out
+swimmers loop) and trip-time statistics; writes a JSON summary (with the same under "ends") and a PNG of example
+trajectories over the vorticity field. The evaluation seed is fixed (distinct from training seeds), so
 every policy faces the same episodes. A trained policy is evaluated on the task it was trained on unless `--task`
 names another; the summary says which.
 """
@@ -29,6 +30,21 @@ from navrl.experiment.figures import plot_evaluation
 from navrl.experiment.policies import naive_policy
 
 EVAL_SEED = 20_210_412
+
+
+def print_ends(ends: dict) -> None:
+    """Where the failures ended: exits by edge (and where along it), timeouts by where they loop."""
+    print("where the failures end:")
+    for name, e in ends.items():
+        if not e["fraction"]:
+            continue
+        if name == "timeout":
+            x, y = e["loop_centre_x_p10_p50_p90"], e["loop_centre_y_p10_p50_p90"]
+            print(f"  {name:16s} {e['fraction']:7.2%}  loop centre x {x[1]:.2f} [{x[0]:.2f}, {x[2]:.2f}], "
+                  f"y {y[1]:.2f} [{y[0]:.2f}, {y[2]:.2f}] (median [10 %, 90 %])")
+        else:
+            a = e["along_edge_p10_p50_p90"]
+            print(f"  {name:16s} {e['fraction']:7.2%}  crossing at {e['along']} = {a[1]:.2f} [{a[0]:.2f}, {a[2]:.2f}]")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -82,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"success rate: {result.success_rate:.2%}")
     for k, v in result.failure_breakdown().items():
         print(f"  {k:10s} {v:7.2%}")
+    print_ends(result.ends())
     tt = result.trip_time_stats()
     print("trip time of successes (D/U∞): mean {mean:.2f} ± {std:.2f}, median {median:.2f}, "
           "10-90 % [{p10:.2f}, {p90:.2f}]".format(**tt))

@@ -44,6 +44,7 @@ from envs.navigation import TASKS, CylinderNavigationEnv, task_name
 from navrl.experiment.config import PAPER, SwimmerConfig, task_of
 from navrl.experiment.export import export_run_outputs
 from navrl.experiment.figures import (
+    fig_episode_ends,
     fig_evaluation_curves,
     fig_heading_fields,
     fig_success_rates,
@@ -74,7 +75,8 @@ from navrl.experiment.wake_analysis import convection_speed, pick_wake_path
 #: --quick: a smoke-sized study (2 seeds, short training, smaller evaluations) that still writes every output
 QUICK = {"seeds": 2, "episodes": 1200, "eval_episodes": 1000, "naive_episodes": 5000,
          "set": {"warmup_frames": 4096, "eval_every": 400, "eval_episodes": 200, "final_eval_episodes": 200}}
-FIGURES = ("training_curves", "success_rates", "trajectories", "heading_fields", "wake_frame", "evaluation_curves")
+FIGURES = ("training_curves", "success_rates", "trajectories", "heading_fields", "wake_frame", "evaluation_curves",
+           "episode_ends")
 
 
 # ---------------------------------------------------------------------------------------------------- command line
@@ -174,6 +176,8 @@ def main(argv: list[str] | None = None) -> dict:
         "heading_fields": lambda: fig_heading_fields(policies, task=task),
         "wake_frame": lambda: fig_wake_frame(wake_path, flow, task, wake["speed"]),
         "evaluation_curves": lambda: fig_evaluation_curves(evaluation_curves(configs, runs_dir), table, tname),
+        "episode_ends": lambda: fig_episode_ends({s: [res for _, res in pairs] for s, pairs in evals.items()}, flow,
+                                                 task),
     }
     logger = ResumableTensorboardLogger("study", log_dir=str(runs_dir / "tensorboard"))
     paths = {name: save_figure(figures[name](), out / "figures" / f"{name}.png", logger, name) for name in FIGURES

@@ -58,6 +58,7 @@ def test_free_stream_far_upstream_is_kept():
     assert all(torch.isfinite(p).all() for p in solver.g)
 
 
+@pytest.mark.numerics
 def test_checkpoint_resume_is_bit_identical(tmp_path):
     cfg = CylinderConfig(**TINY)
     a = CylinderFlowSolver(cfg)

@@ -56,3 +56,64 @@ def test_pictures_are_written(tmp_path):
     assert gif.stat().st_size > 10_000
     with pytest.raises(ValueError, match="unsupported"):
         animate_rollout(env.flow, short, res.success.numpy(), res.target.numpy(), 0.0, tmp_path / "a.avi")
+
+
+class _ConstantHeading(torch.nn.Module):
+    def __init__(self, theta: float):
+        super().__init__()
+        self.theta = theta
+
+    def forward(self, position: torch.Tensor) -> torch.Tensor:
+        return torch.full_like(position[..., :1], self.theta)
+
+
+def test_exit_side_names_the_edge_beyond_which_an_end_lies():
+    from navrl.experiment.evaluation import EXIT_SIDES, exit_side
+
+    area = (-2.0, 14.0, -6.0, 6.0)
+    ends = torch.tensor([[-2.1, 0.0], [14.2, 3.0], [5.0, -6.05], [5.0, 6.3], [5.0, 0.0], [14.1, 6.5], [-2.4, -6.1]])
+    names = ["none", *EXIT_SIDES]
+    got = [names[i] for i in exit_side(ends, area).tolist()]
+    # a corner counts for the edge overshot farthest
+    assert got == ["upstream", "downstream", "bottom", "top", "none", "top", "upstream"]
+
+
+@pytest.mark.parametrize("theta, edge", [(np.pi / 2, "top"), (-np.pi / 2, "bottom"), (0.0, "downstream")])
+def test_evaluation_records_which_edge_each_exit_crosses_and_where(theta, edge):
+    """Swimmers that head one way at 3 U∞ (faster than the flow) leave through that edge; the edges' shares add up
+    to the exit share, and the crossings lie along the edge."""
+    from tensordict.nn import TensorDictModule
+
+    from navrl.experiment.evaluation import EXIT_SIDES
+
+    env = CylinderNavigationEnv(64, sensors="flow_blind", task="published", swim_speed=3.0)
+    policy = TensorDictModule(_ConstantHeading(theta), in_keys=["position"], out_keys=["action"])
+    res = evaluate(env, policy, 64, seed=3, keep_trajectories=0)
+    shares = res.end_breakdown()
+    assert sum(shares.values()) == pytest.approx(res.failure_breakdown()["exit"])
+    assert shares[f"exit_{edge}"] > 0.9
+    ends = res.ends()
+    assert set(ends) == {*(f"exit_{name}" for name in EXIT_SIDES), "timeout"}
+    lo, mid, hi = ends[f"exit_{edge}"]["along_edge_p10_p50_p90"]
+    x0, x1, y0, y1 = env.config.area
+    bounds = (y0, y1) if edge in ("upstream", "downstream") else (x0, x1)
+    assert bounds[0] <= lo <= mid <= hi <= bounds[1] + 0.5
+    summary = res.summary()
+    assert summary["ends"] == ends and summary["area"] == list(env.config.area)
+    json.dumps(summary)
+
+
+def test_timeouts_are_located_by_their_loop():
+    """A swimmer that holds station against the free stream times out; its loop centre is where it hovers."""
+    from tensordict.nn import TensorDictModule
+
+    from envs.navigation import TIMEOUT
+
+    env = CylinderNavigationEnv(32, sensors="flow_blind", task="published", swim_speed=1.0)
+    policy = TensorDictModule(_ConstantHeading(np.pi), in_keys=["position"], out_keys=["action"])
+    res = evaluate(env, policy, 32, seed=4, keep_trajectories=0)
+    timed_out = res.failure == TIMEOUT
+    assert timed_out.any()
+    ends = res.ends()["timeout"]
+    assert ends["fraction"] == pytest.approx(float(timed_out.float().mean()))
+    torch.testing.assert_close(res.loop_centre[timed_out], res.end_position[timed_out], atol=1.0, rtol=0)

@@ -16,15 +16,27 @@ NAVIGATION_AREA = NavigationConfig().area  # the task's area, defined once in th
 
 
 def _attrs(period: float) -> dict:
-    return {"re": 400.0, "shedding_period": period}
+    return {"re": 400.0, "u_inf": 1.0, "shedding_period": period}
+
+
+def _wake_like(n_t, ny, nx, x0, y0, dx):
+    """A uniform free stream U∞ = 1 plus a travelling divergence-free perturbation (stream function
+    ψ = 0.1 sin(x − c t) sin(y)), with random ω and p: what the load's physical checks accept."""
+    x = x0 + np.arange(nx) * dx
+    y = y0 + np.arange(ny) * dx
+    phase = 2 * np.pi * np.arange(n_t)[:, None, None] / n_t
+    xx, yy = x[None, None, :] - phase, y[None, :, None]
+    u = 1.0 + 0.1 * np.sin(xx) * np.cos(yy)  # ψ_y
+    v = -0.1 * np.cos(xx) * np.sin(yy)  # −ψ_x
+    rng = np.random.default_rng(0)
+    return {"u": u, "v": v, **{k: rng.standard_normal((n_t, ny, nx)) for k in ("omega", "p")}}
 
 
 def _write_small(path, n_t=6, ny=14, nx=18, x0=-2.5, y0=-6.5, dx=1.0, period=4.5, **overrides):
-    rng = np.random.default_rng(0)
-    fields = {k: rng.standard_normal((n_t, ny, nx)).astype(np.float32) for k in ("u", "v", "omega", "p")}
+    fields = {k: a.astype(np.float32) for k, a in _wake_like(n_t, ny, nx, x0, y0, dx).items()}
     fields.update(overrides.pop("fields", {}))
     attrs = {**_attrs(period), **overrides.pop("attrs", {})}
-    return write_dataset(path, fields, x0, y0, dx, dx, period / n_t, attrs)
+    return write_dataset(path, fields, x0, y0, dx, dx, period / n_t, attrs, dtype=np.float32)
 
 
 def test_round_trip_of_written_dataset(tmp_path):
@@ -97,6 +109,90 @@ def test_unknown_channel(tmp_path):
         FlowField.load(path, channels=("u", "speed"), area=None)
 
 
+def _edit(path, **datasets):
+    """Overwrite datasets (name -> array) or attributes (name -> value, with `attr_` prefix) of a written file."""
+    with h5py.File(path, "a") as h5:
+        for name, value in datasets.items():
+            if name.startswith("attr_"):
+                h5.attrs[name[5:]] = value
+            else:
+                del h5[name]
+                h5.create_dataset(name, data=value)
+
+
+def test_the_written_wake_like_fields_pass_the_physical_checks(tmp_path):
+    """The positive case of the checks below: a consistent file loads (and so do the shipped and generated wakes,
+    `test_packaged_dataset_is_valid`, `test_generated_wake_loads`)."""
+    FlowField.load(_write_small(tmp_path / "f.h5"), area=None)
+
+
+@pytest.mark.parametrize("axis, wrong, match", [
+    ("x", lambda x: x + 0.5, r"'x'\[0\] = -2 disagrees with the stored origin and spacing"),
+    ("y", lambda y: y * 1.01, "'y'.* disagrees with the stored origin and spacing"),
+    ("x", lambda x: x[:-1], "'x' holds 17 x coordinates, the fields 18"),
+])
+def test_coordinates_that_disagree_with_origin_and_spacing_are_refused(tmp_path, axis, wrong, match):
+    path = _write_small(tmp_path / "f.h5")
+    with h5py.File(path) as h5:
+        values = h5[axis][...]
+    _edit(path, **{axis: wrong(values)})
+    with pytest.raises(FlowFieldError, match=match):
+        FlowField.load(path, area=None)
+
+
+@pytest.mark.parametrize("wrong, match", [
+    (lambda t: t[::-1].copy(), "'t' is not strictly increasing"),
+    (lambda t: t * 1.1, r"'t'\[5\] = .* disagrees with the stored origin and spacing"),
+    (lambda t: np.concatenate([t[:2], t[3:4], t[2:3], t[4:]]), "'t' is not strictly increasing"),
+])
+def test_snapshot_times_out_of_order_or_off_the_interval_are_refused(tmp_path, wrong, match):
+    path = _write_small(tmp_path / "f.h5")
+    with h5py.File(path) as h5:
+        t = h5["t"][...]
+    _edit(path, t=wrong(t))
+    with pytest.raises(FlowFieldError, match=match):
+        FlowField.load(path, area=None)
+
+
+@pytest.mark.parametrize("name", ["re", "u_inf"])
+@pytest.mark.parametrize("value, match", [
+    (None, "missing attributes"), ("fast", "is 'fast', not a finite number"), (0.0, "it must be positive"),
+    (-400.0, "it must be positive"), (np.nan, "not a finite number"),
+])
+def test_a_missing_non_numeric_or_non_positive_reynolds_number_or_free_stream_is_refused(tmp_path, name, value,
+                                                                                         match):
+    path = _write_small(tmp_path / "f.h5")
+    with h5py.File(path, "a") as h5:
+        if value is None:
+            del h5.attrs[name]
+        else:
+            h5.attrs[name] = value
+    with pytest.raises(FlowFieldError, match=f"{name}.*{match}|{match}.*{name}"):
+        FlowField.load(path, area=None)
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda f: {"u": 0.05 * f["u"], "v": 0.05 * f["v"]}, r"inflow side .* is 0.05 U∞"),  # lattice units
+    (lambda f: {"u": -f["u"]}, r"inflow side .* is -1 U∞"),
+    (lambda f: {"u": f["v"], "v": f["u"]}, r"inflow side"),
+    (lambda f: {"v": -f["v"]}, r"∇·\(u, v\) is .* of the RMS velocity gradient"),
+    (lambda f: {"v": np.roll(f["v"], 2, axis=0)}, r"∇·\(u, v\)"),  # v from other snapshots than u
+])
+def test_velocities_inconsistent_with_an_incompressible_wake_are_refused(tmp_path, change, match):
+    path = _write_small(tmp_path / "f.h5")
+    with h5py.File(path) as h5:
+        fields = {k: h5[k][...] for k in ("u", "v")}
+    _edit(path, **change(fields))
+    with pytest.raises(FlowFieldError, match=match):
+        FlowField.load(path, area=None)
+
+
+def test_a_free_stream_attribute_that_disagrees_with_the_velocities_is_refused(tmp_path):
+    path = _write_small(tmp_path / "f.h5", attrs={"u_inf": 20.0})  # e.g. the lattice speed's reciprocal
+    with pytest.raises(FlowFieldError, match=r"is 0.05 U∞ \(u_inf = 20.0\)"):
+        FlowField.load(path, area=None)
+
+
 def _analytic(x, y, t, period=4.0):
     w = 2 * math.pi / period
     u = torch.sin(x) * torch.cos(y) * torch.cos(w * t) + 1.0
@@ -108,6 +204,7 @@ def _flow(nx, ny, n_t=32, compile=False):
     return FlowField.from_function(_analytic, (-2.0, 14.0), (-6.0, 6.0), (ny, nx), period=4.0, n_t=n_t, compile=compile)
 
 
+@pytest.mark.numerics
 def test_exact_on_grid_nodes_and_snapshot_times():
     flow = _flow(33, 25, n_t=8)
     xg, yg = flow.x_grid(), flow.y_grid()
@@ -135,6 +232,7 @@ def test_time_is_periodic_and_linear_between_snapshots():
     torch.testing.assert_close(mid[0], 0.5 * (flow.data[7, 7, 5] + flow.data[0, 7, 5]), atol=1e-5, rtol=0)
 
 
+@pytest.mark.numerics
 def test_bilinear_fields_are_reproduced_exactly():
     def fn(x, y, t):
         f = 0.3 + 0.2 * x - 0.1 * y + 0.05 * x * y
@@ -177,6 +275,7 @@ def test_sample_keeps_batch_shape_and_dict_view():
     assert set(d) == {"u", "v", "omega"} and d["u"].shape == (3, 5)
 
 
+@pytest.mark.numerics
 def test_compiled_kernel_matches_eager():
     eager, compiled = _flow(33, 25, n_t=8), _flow(33, 25, n_t=8, compile=True)
     g = torch.Generator().manual_seed(3)
@@ -191,8 +290,9 @@ def test_gradient_channels_match_analytic_derivatives(tmp_path):
     x = np.linspace(-2.5, 14.5, nx)
     y = np.linspace(-6.5, 6.5, ny)
     xx, yy = np.meshgrid(x, y)
-    u = np.broadcast_to(np.sin(0.5 * xx) * np.cos(0.5 * yy), (n_t, ny, nx))
-    v = np.broadcast_to(np.cos(0.5 * xx) * np.sin(0.3 * yy), (n_t, ny, nx))
+    # a free stream and a divergence-free perturbation: ψ = y + 0.5 sin(0.5 x) sin(0.3 y), u = ψ_y, v = −ψ_x
+    u = np.broadcast_to(1.0 + 0.15 * np.sin(0.5 * xx) * np.cos(0.3 * yy), (n_t, ny, nx))
+    v = np.broadcast_to(-0.25 * np.cos(0.5 * xx) * np.sin(0.3 * yy), (n_t, ny, nx))
     path = write_dataset(
         tmp_path / "g.h5",
         {"u": u, "v": v, "omega": u * 0},
@@ -209,14 +309,14 @@ def test_gradient_channels_match_analytic_derivatives(tmp_path):
     got = flow.sample(px, py, torch.zeros(2)).double()
     want = torch.stack(
         [
-            0.5 * torch.cos(0.5 * px) * torch.cos(0.5 * py),
-            -0.5 * torch.sin(0.5 * px) * torch.sin(0.5 * py),
-            -0.5 * torch.sin(0.5 * px) * torch.sin(0.3 * py),
-            0.3 * torch.cos(0.5 * px) * torch.cos(0.3 * py),
+            0.075 * torch.cos(0.5 * px) * torch.cos(0.3 * py),
+            -0.045 * torch.sin(0.5 * px) * torch.sin(0.3 * py),
+            0.125 * torch.sin(0.5 * px) * torch.sin(0.3 * py),
+            -0.075 * torch.cos(0.5 * px) * torch.cos(0.3 * py),
         ],
         dim=-1,
     ).double()
-    torch.testing.assert_close(got, want, atol=3e-3, rtol=0)
+    torch.testing.assert_close(got, want, atol=1e-3, rtol=0)
 
 
 def test_packaged_dataset_is_valid():

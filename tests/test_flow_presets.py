@@ -1,4 +1,4 @@
-"""The task independent of the cylinder: flow presets, the analytic double gyre, and the cylinder kept bit for bit."""
+"""The task independent of the cylinder: flow presets, the analytic double gyre, the cylinder's recorded episodes."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import math
 import gymnasium as gym
 import pytest
 import torch
-from cylinder_episodes import RECORD, all_hashes  # tests/ is on sys.path (pytest prepends it)
+from cylinder_episodes import ATOL, RECORD, RTOL, rollout  # tests/ is on sys.path (pytest prepends it)
 from torchrl.envs.utils import check_env_specs
 
 import envs  # noqa: F401  (registers the gymnasium ids)
@@ -18,10 +18,20 @@ from envs.navigation import TASKS, CylinderNavigationEnv, task_preset
 from envs.navigation.flows import build_flow, velocity_scale
 
 
-def test_cylinder_presets_give_the_recorded_episodes_bit_for_bit():
-    """Rollouts (observations, rewards, positions, times, outcomes, resets) of the cylinder presets hash to the
-    record written from the env before the task took its flow as a parameter (commit 63390f3)."""
-    assert all_hashes() == json.loads(RECORD.read_text())
+@pytest.mark.numerics
+@pytest.mark.parametrize("case", json.loads(RECORD.read_text()))
+def test_cylinder_presets_give_the_recorded_episodes(case):
+    """Rollouts of the cylinder presets reproduce the record written from the env before the task took its flow as
+    a parameter (commit 63390f3): every finished episode's step, swimmer, outcome and length exactly; the per-step
+    means of reward, position, observation and time to RTOL = 1e-4, ATOL = 1e-5 (tests/cylinder_episodes.py says
+    why that tolerance holds on any CPU)."""
+    task, sensors = case.split("/")
+    want, got = json.loads(RECORD.read_text())[case], rollout(task, sensors)
+    assert got["finished_episodes"] == want["finished_episodes"]
+    assert got["episodes"] == want["episodes"]
+    for key, ref in want["means"].items():
+        torch.testing.assert_close(torch.tensor(got["means"][key], dtype=torch.float64),
+                                   torch.tensor(ref, dtype=torch.float64), rtol=RTOL, atol=ATOL, msg=key)
 
 
 def _points(n=4000, length=1.0, seed=0):
@@ -93,6 +103,7 @@ def test_gyre_task_env_gymnasium_and_errors():
         DoubleGyre.for_swimmer(1.0, channels=("u", "v", "p"))
 
 
+@pytest.mark.numerics
 def test_a_dataset_path_is_a_flow_and_the_cylinder_flow_name_loads_the_packaged_wake():
     from envs.flow.field import default_dataset_path
 
@@ -142,16 +153,16 @@ def test_comma_joined_datasets_build_a_mixture(tmp_path):
     from envs.flow.mixture import FlowMixture
 
     paths = []
-    for i, (u0, period) in enumerate(((0.2, 2.0), (-0.2, 5.0))):
+    for i, (u0, period) in enumerate(((0.2, 2.0), (0.3, 5.0))):
         shape = (4, 29, 37)  # n_t, ny, nx on x ∈ [-3, 15], y ∈ [-7, 7] at spacing 0.5
         fields = {"u": np.full(shape, u0), "v": np.zeros(shape), "omega": np.zeros(shape), "p": np.zeros(shape)}
         paths.append(write_dataset(tmp_path / f"s{i}.h5", fields, -3.0, -7.0, 0.5, 0.5, period / 4,
-                                   {"re": 100.0 * (i + 1), "shedding_period": period}))
+                                   {"re": 100.0 * (i + 1), "u_inf": u0, "shedding_period": period}))
     task = task_preset("published", flow=f"{paths[0]},{paths[1]}")
     env = CylinderNavigationEnv(64, sensors="velocity", config=task, seed=0)
     assert isinstance(env.flow, FlowMixture) and env.flow.members == 2
     obs = env.reset()["observation"][:, 2]
-    assert {round(v, 3) for v in obs.tolist()} == {0.2, -0.2}  # float16 storage: 0.2 to 3 decimals
+    assert {round(v, 3) for v in obs.tolist()} == {0.2, 0.3}  # float16 storage: 0.2 to 3 decimals
 
 
 def test_planner_on_the_analytic_gyre():

@@ -1,18 +1,27 @@
 """Stacked multi-run training equals separate runs: the whole loop (2 runs vs `train` twice, equal and unequal
 budgets, resuming a single run's checkpoint inside a stack) and its pieces (stacked Adam, the vmapped loss).
 
-Tolerance: none.  With `compile=False` on both sides every stacked computation is, element by element, the one a
-single run does (batched GEMM slices equal unbatched GEMMs on this CPU's MKL, reductions run over the same
-contiguous rows, Adam is the same fused kernel, each run draws from its own generators), so episode records,
-weights, Adam moments, ReF-ER memories and RNG states are compared with `torch.equal`.
-`test_stacked_core_is_bitwise_the_single_loss` checks that premise directly; if a different BLAS breaks it, the
-runs still agree to floating-point noise (see the slow compiled test, which compares with a tolerance).
+What is equal, and how (docs/testing.md, "What is equal bit for bit"):
+
+* **Exactly, on any CPU**: everything discrete — the episodes each run collects and their outcomes, frame and
+  gradient-step counts, the replay memory's indices and flags, RNG states, resumes.
+* **To a stated tolerance**: the floats. A stacked run computes its networks through `vmap` on ``[K, B]``
+  batches, which take other GEMM kernels than a single run's ``[B]`` batches (and which kernels depends on the
+  CPU's instruction set: bit-for-bit agreement seen on one Intel machine failed on an AMD EPYC with AVX-512). A
+  reordered float32 sum of ``n`` terms differs by at most ``~n·eps`` of its terms' magnitudes, so one loss
+  evaluation (``n = B = 64``) agrees to ``LOSS_RTOL = B·eps ≈ 7.6e-6`` of each tensor's largest element; over a
+  short training run the difference is carried forward through ~1,000 Adam steps and the memory's Retrace
+  targets, measured at ≤ 1.2e-5 of each tensor's largest element (the whole checkpoint, AVX-512 and ATen's
+  default kernels alike), and compared to ``RUN_RTOL = 1e-4``.  The comparison is norm-wise per tensor
+  (``max|a − b| ≤ rtol · max|b|``), not element-wise: an element that is a small difference of large terms
+  carries the rounding of the large ones.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -34,39 +43,60 @@ TINY = dict(workers=0, envs_per_worker=16, frames_per_batch=128, warmup_frames=6
             progress=False)
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.numerics]
 
 
-def assert_same(a, b, where: str = "") -> None:
-    """Recursive exact equality of checkpoint contents (tensors with torch.equal, the rest with ==)."""
+#: float32 rounding of one loss evaluation over a batch of 64 (see the module docstring)
+LOSS_RTOL = 64 * torch.finfo(torch.float32).eps
+#: the floats of two short training runs whose networks ran through different kernels (see the module docstring)
+RUN_RTOL = 1e-4
+
+
+def assert_same(a, b, where: str = "", rtol: float = 0.0) -> None:
+    """Recursive equality of checkpoint or summary contents: integers, booleans, strings and the NaN placeholders
+    (values not recorded) exactly; floats exactly at ``rtol = 0``, else norm-wise, ``max|a − b| ≤ rtol · max|b|``
+    per tensor (``|a − b| ≤ rtol · |b|`` for a Python float)."""
     if isinstance(a, dict):
         assert set(a) == set(b), f"{where}: keys {sorted(set(a) ^ set(b))}"
         for k in a:
-            assert_same(a[k], b[k], f"{where}/{k}")
+            assert_same(a[k], b[k], f"{where}/{k}", rtol)
     elif isinstance(a, list | tuple):
         assert len(a) == len(b), where
         for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{where}[{i}]")
+            assert_same(x, y, f"{where}[{i}]", rtol)
     elif isinstance(a, torch.Tensor):
         assert a.dtype == b.dtype and a.shape == b.shape, where
-        if a.is_floating_point():  # bit for bit, NaN placeholders (values not recorded) included
+        if not a.is_floating_point():
+            assert torch.equal(a, b), where
+        elif rtol == 0.0:  # bit for bit, NaN placeholders included
             torch.testing.assert_close(a, b, rtol=0.0, atol=0.0, equal_nan=True, msg=lambda m: f"{where}: {m}")
         else:
-            assert torch.equal(a, b), where
+            assert torch.equal(a.isnan(), b.isnan()), f"{where}: NaN placeholders differ"
+            finite = ~b.isnan()
+            if finite.any():
+                x, y = a[finite].double(), b[finite].double()
+                diff, scale = (x - y).abs().max().item(), y.abs().max().item()
+                assert diff <= rtol * scale, f"{where}: max|a - b| = {diff:.3g} > {rtol:g} * max|b| = {scale:.3g}"
+    elif isinstance(a, float) and isinstance(b, float):
+        if math.isnan(a) or math.isnan(b):
+            assert math.isnan(a) and math.isnan(b), f"{where}: {a!r} != {b!r}"
+        else:
+            assert abs(a - b) <= rtol * abs(b), f"{where}: {a!r} != {b!r} (rtol {rtol:g})"
     else:
         assert a == b, f"{where}: {a!r} != {b!r}"
 
 
 def compare_runs(single_dir: Path, stacked_dir: Path, cfg: SwimmerConfig) -> None:
+    """A stacked run against the same run alone: what is discrete exactly, the floats to `RUN_RTOL`."""
     a = load_checkpoint(single_dir / cfg.run_name / "checkpoint.pt", kind="training")
     b = load_checkpoint(stacked_dir / cfg.run_name / "checkpoint.pt", kind="training")
     assert b["stacked"] and "stacked" not in a
     for key in ("record", "policy", "trainer", "rng", "resumes"):
-        assert_same(a[key], b[key], f"{cfg.run_name}/{key}")
+        assert_same(a[key], b[key], f"{cfg.run_name}/{key}", RUN_RTOL)
     sa = json.loads((single_dir / cfg.run_name / "summary.json").read_text())
     sb = json.loads((stacked_dir / cfg.run_name / "summary.json").read_text())
     for key in ("episodes", "frames", "gradient_steps", "evaluation"):
-        assert sa[key] == sb[key], key
+        assert_same(sa[key], sb[key], key, RUN_RTOL)
 
 
 def run_both(tmp_path: Path, configs: list[SwimmerConfig]) -> tuple[Path, Path, list[dict]]:
@@ -78,7 +108,8 @@ def run_both(tmp_path: Path, configs: list[SwimmerConfig]) -> tuple[Path, Path, 
 
 
 def test_two_stacked_runs_equal_two_separate_runs(tmp_path):
-    """The acceptance test: a 2-run batch equals 2 separate short `train(cfg)` runs (workers = 0), exactly."""
+    """The acceptance test: a 2-run batch equals 2 separate short `train(cfg)` runs (workers = 0): the same
+    episodes, outcomes and counts exactly, the floats to `RUN_RTOL`."""
     configs = [SwimmerConfig(sensors="velocity", seed=s, episodes=120, **TINY) for s in (0, 1)]
     single, stacked, summaries = run_both(tmp_path, configs)
     for cfg, summary in zip(configs, summaries, strict=True):
@@ -107,7 +138,8 @@ def test_runs_with_different_budgets_freeze_at_their_own(tmp_path):
 
 def test_a_single_runs_checkpoint_resumes_inside_a_stack(tmp_path):
     """Checkpoints are per run and in `train`'s format: runs started alone continue stacked exactly as they
-    would continue alone (and, by the tests above, stacked checkpoints are the single runs' checkpoints).  The
+    would continue alone, to `RUN_RTOL` (and, by the tests above, stacked checkpoints are the single runs'
+    checkpoints).  The
     two runs have different sensor sets of one observation size (vorticity, velocity), which share a stack."""
     first = [SwimmerConfig(sensors=name, seed=s, episodes=50, **TINY)
              for name, s in (("vorticity", 4), ("velocity", 5))]
@@ -142,8 +174,15 @@ def test_a_resumed_run_drops_the_episodes_in_flight(tmp_path):
     assert summary["resumes"] == 1 and summary["episodes"] >= 200
 
 
+#: K Adams in one fused call against K separate ones: the same element-wise arithmetic, but each run's elements sit
+#: at other offsets of the vectorised loop (body or tail, which may contract multiply-adds differently), so a
+#: few float32 roundings per update apart: 5 updates, compared norm-wise to 1e-6
+ADAM_RTOL = 1e-6
+
+
 def test_stacked_adam_equals_independent_adams():
-    """K Adams in one fused call: runs that skip a step stay untouched, each run has its own step count and lr."""
+    """K Adams in one fused call: runs that skip a step stay untouched, each run has its own step count and lr;
+    the parameters and moments equal K separate Adams' to `ADAM_RTOL`, the step counts exactly."""
     torch.manual_seed(0)
     K = 3
     shapes = [(5, 4), (5,), (2, 5)]
@@ -166,14 +205,14 @@ def test_stacked_adam_equals_independent_adams():
             adams[k].step()
     for k in range(K):
         for p, q in zip(stacked, singles[k], strict=True):
-            assert torch.equal(p.detach()[k], q.detach())
-        assert_same(opt.run_state_dict(k), adams[k].state_dict(), f"adam {k}")
+            assert_same(p.detach()[k], q.detach(), f"run {k}", ADAM_RTOL)
+        assert_same(opt.run_state_dict(k), adams[k].state_dict(), f"adam {k}", ADAM_RTOL)
     steps = [int(s) for s in opt.steps[:, 0]]
     assert steps == [3, 3, 4]  # the steps each run took in the schedule above
     # a run's state round-trips through torch.optim.Adam's format
     other = StackedAdam([torch.zeros_like(p) for p in stacked], lr=1e-3)
     other.load_run_state_dict(1, adams[1].state_dict())
-    assert_same(other.run_state_dict(1), adams[1].state_dict(), "loaded")
+    assert_same(other.run_state_dict(1), adams[1].state_dict(), "loaded")  # a copy: bit for bit
     # the foreach implementation (a benchmark variant) agrees to rounding
     init = [torch.randn(K, *s) for s in shapes]
     a, b = ([p.clone().requires_grad_(True) for p in init] for _ in range(2))
@@ -189,9 +228,9 @@ def test_stacked_adam_equals_independent_adams():
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-7)
 
 
-def test_stacked_core_is_bitwise_the_single_loss():
-    """The premise of the exact comparisons: the one `VRACERLoss` over K stacked networks ([K, B], vmap) gives,
-    slice by slice, the losses and gradients it gives one run at a time."""
+def test_stacked_core_is_the_single_loss_to_rounding():
+    """The one `VRACERLoss` over K stacked networks ([K, B], vmap) gives, slice by slice, the losses and gradients
+    it gives one run at a time, to `LOSS_RTOL` (B·eps: other GEMM kernels, other summation orders)."""
     torch.manual_seed(1)
     K, B, d = 3, 64, 4
     nets = [ActorCriticNet(d, 1) for _ in range(K)]
@@ -212,9 +251,11 @@ def test_stacked_core_is_bitwise_the_single_loss():
         res = VRACERLoss(net)(TensorDict(td, [B]))
         total = res["loss_policy"] + res["loss_value"] + res["loss_kl"]
         total.backward()
-        assert torch.equal(res["loss_policy"], out[0][k]) and torch.equal(res["loss_value"], out[1][k])
+        for i, key in enumerate(("loss_policy", "loss_value", "loss_kl")):
+            assert_same(res[key].detach(), out[i][k].detach(), key, LOSS_RTOL)
         for name, p in net.named_parameters():
-            assert torch.equal(p.grad, stack.params[name].grad[k]), name
+            assert not torch.equal(p.grad, torch.zeros_like(p.grad)), name
+            assert_same(p.grad, stack.params[name].grad[k], name, LOSS_RTOL)
 
 
 def test_check_stackable_says_what_differs(tmp_path):

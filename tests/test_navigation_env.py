@@ -210,6 +210,7 @@ def _rollout(seed, noise=None):
     return torch.stack(obs)
 
 
+@pytest.mark.numerics
 def test_identical_seeds_give_identical_rollouts():
     torch.testing.assert_close(_rollout(7), _rollout(7), rtol=0, atol=0)
     torch.testing.assert_close(_rollout(7, noise=0.1), _rollout(7, noise=0.1), rtol=0, atol=0)

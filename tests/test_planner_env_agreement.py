@@ -22,17 +22,14 @@ from envs.navigation.dynamics import Outcome
 from navrl.planning import HIT_OBSTACLE, LEFT_AREA, RUNNING, SUCCESS, euler_rollout
 from navrl.planning.wake import START_DISK, TARGET_DISK, draw_disk, sample_episodes, start_disk_of
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.numerics]
 
 B = 48  # 16 aiming at the target, 16 random headings, 8 swimming into the cylinder, 8 swimming upstream
 
 
 @pytest.fixture(scope="module")
 def flow():
-    try:
-        return CylinderNavigationEnv(1, sensors="velocity").flow
-    except FileNotFoundError:
-        pytest.skip("the packaged flow dataset has not been generated")
+    return CylinderNavigationEnv(1, sensors="velocity").flow  # the shipped wake: missing is a packaging failure
 
 
 def env_rollout(env: CylinderNavigationEnv, start, target, t0, seed: int):

@@ -14,10 +14,9 @@ import math
 import pytest
 import torch
 
+from envs import FlowField
 from navrl.planning.evaluate import VARIANTS, discrete_crosscheck, evaluate_oracle, solve_targets
 from navrl.planning.wake import START_DISK, sample_episodes, solve_wake_target
-
-envs = pytest.importorskip("envs")
 
 
 @pytest.fixture(scope="module")
@@ -25,9 +24,7 @@ def flow():
     n = torch.get_num_threads()
     torch.set_num_threads(1)  # two cores shared with other jobs
     try:
-        yield envs.FlowField.load(channels=("u", "v"))
-    except FileNotFoundError:
-        pytest.skip("the packaged flow dataset has not been generated")
+        yield FlowField.load(channels=("u", "v"))  # the shipped wake: a missing file is a packaging failure
     finally:
         torch.set_num_threads(n)
 

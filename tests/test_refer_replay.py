@@ -288,6 +288,7 @@ def test_a_resumed_stream_does_not_splice_onto_an_episode_in_flight():
         without_episodes_in_flight({"_storage": {}})
 
 
+@pytest.mark.numerics
 def test_checkpoint_round_trip_is_exact():
     def make():
         return ReFERReplayBuffer(300, batch_size=32, max_episode_steps=40, full_recompute_interval=7,

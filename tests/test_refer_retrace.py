@@ -26,7 +26,7 @@ TRUNCATED_Q = [27.515125, 38.9225, 41.025, 49.0]  # with V(s_T) = 50
 FINAL_VALUE = 50.0
 
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.numerics]
 
 
 def test_hand_computed_pure_function():
@@ -149,6 +149,35 @@ def test_blocked_targets_match_naive_under_random_updates(block_size):
     for episode in range(storage.num_episodes):
         slots, q = _naive_targets(storage, episode)
         torch.testing.assert_close(storage.replay_fields(slots)["retrace_target"].double(), q, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("truncated", [False, True])
+def test_gamma_one_gives_undiscounted_returns_over_the_longest_episode(truncated):
+    """γ = 1 (the letter's eq. 4: the undiscounted return is −T_f plus a constant): nothing in the memory divides
+    by 1 − γ or needs products to shrink. Over a 400-step episode (the task's time limit) the first targets are
+    the undiscounted returns-to-go (+ V(s_T) if truncated), and after replays with off-policy weights the blocked
+    solver still equals the naive backward loop."""
+    g = torch.Generator().manual_seed(11)
+    length = 400
+    buffer = ReFERReplayBuffer(1024, batch_size=8, max_episode_steps=length, gamma=1.0, block_size=16, seed=2)
+    storage = buffer.storage
+    rewards = (torch.randn(length, generator=g) - 0.3).tolist()
+    buffer.extend(_episode_td([0.5] * 7, 0, truncated=False))  # so that the long episode straddles blocks
+    buffer.extend(_episode_td(rewards, 1, truncated, final_value=3.0))
+    slots = storage.episode_slots(1)
+    r = torch.tensor(rewards, dtype=torch.float64)
+    returns = r.flip(0).cumsum(0).flip(0) + (3.0 if truncated else 0.0)
+    torch.testing.assert_close(storage.targets(slots).double(), returns, rtol=1e-5, atol=1e-3)
+    for _ in range(5):
+        index = slots[torch.randperm(length, generator=g)[:64]]
+        rho = torch.exp(2 * (2 * torch.rand(64, generator=g) - 1))
+        storage.write_replay(index, rho, torch.randn(64, generator=g), storage.targets(index))
+        _, q = _naive_targets(storage, 1)
+        got = storage.targets(slots).double()
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got, q, rtol=1e-5, atol=1e-3)
+    storage.recompute_all()
+    torch.testing.assert_close(storage.replay_fields(slots)["retrace_target"].double(), q, rtol=1e-5, atol=1e-3)
 
 
 def test_blocked_recurrence_solve_all_and_query_agree_with_padded_scan():

@@ -63,6 +63,7 @@ TINY = dict(episodes=30, warmup_frames=600, batch_size=64, memory_size=4096, env
             eval_every=10**6, eval_episodes=16, final_eval_episodes=16, compile=False, progress=False)
 
 
+@pytest.mark.numerics
 def test_two_processes_train_report_and_repeat_exactly(tmp_path):
     """Side-by-side processes give every run its summary, and the same plan run again gives the same runs bit for
     bit (collection is in-process and each process's stacks are fixed by the plan)."""

@@ -24,6 +24,7 @@ def _episodes(n_envs=6, steps=90, episode=30, seed=0):
         ("collector", "traj_ids"): ids}, [n_envs, steps])
 
 
+@pytest.mark.numerics
 @pytest.mark.slow
 def test_compiled_buffer_kernels_match_eager():
     torch.set_num_threads(1)
@@ -50,6 +51,7 @@ def test_compiled_buffer_kernels_match_eager():
     assert s0.far_count == s1.far_count and buffers[0].beta == buffers[1].beta
 
 
+@pytest.mark.numerics
 @pytest.mark.slow
 def test_compiled_loss_matches_eager():
     torch.manual_seed(0)

@@ -109,6 +109,7 @@ def _analytic_output_gradients(td, loc, scale, value, direction):
     return d_m, d_s, d_v, rho, near
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("direction", ["behavior_current", "current_behavior"])
 def test_autograd_equals_per_sample_rule(direction):
     torch.manual_seed(0)

@@ -66,6 +66,7 @@ def test_smoke_training_accounting_annealing_and_logging(tmp_path):
     assert float(rows[-1][1]) == pytest.approx(last["refer/beta"])
 
 
+@pytest.mark.numerics
 def test_trainer_checkpoint_round_trip(tmp_path):
     ac, buffer, trainer, train = _setup(frames=1000, warmup=500)
     train()

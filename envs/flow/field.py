@@ -7,6 +7,7 @@ with no Python loop over points; `compile=True` fuses them into one kernel with 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from importlib import resources
 from pathlib import Path
@@ -20,7 +21,20 @@ import torch
 TASK_AREA = "task"
 STORED_CHANNELS = ("u", "v", "omega", "p")
 GRADIENT_CHANNELS = ("dudx", "dudy", "dvdx", "dvdy")
-REQUIRED_ATTRS = ("format_version", "re", "x0", "y0", "dx", "dy", "dt_snapshot", "shedding_period")
+REQUIRED_ATTRS = ("format_version", "re", "u_inf", "x0", "y0", "dx", "dy", "dt_snapshot", "shedding_period")
+#: attributes that must be finite numbers, and those of them that must also be positive
+NUMERIC_ATTRS = ("re", "u_inf", "x0", "y0", "dx", "dy", "dt_snapshot", "shedding_period")
+POSITIVE_ATTRS = ("re", "u_inf", "dx", "dy", "dt_snapshot", "shedding_period")
+#: stored coordinates and times may differ from origin + index × spacing by this fraction of one spacing
+COORDINATE_TOLERANCE = 1e-3
+#: the load's physical checks of (u, v): the inflow column's median u within this fraction of U∞ ...
+INFLOW_TOLERANCE = 0.2
+#: ... and RMS ∇·(u, v) at most this fraction of the RMS velocity gradient (away from the cylinder's wall). The
+#: shipped wake gives 0.021 (float16 storage and the LBM's weak compressibility); v with the wrong sign, u and v
+#: swapped, or unrelated fields give ≈ 1.
+MAX_RELATIVE_DIVERGENCE = 0.2
+#: at most this many evenly spaced snapshots enter the divergence check (it is a consistency check, not validation)
+DIVERGENCE_SNAPSHOTS = 8
 DEFAULT_DATASET = "cylinder_re400.h5"
 
 
@@ -158,6 +172,80 @@ def require_covers(bounds: Sequence[float], area: Sequence[float], what: str, to
         )
 
 
+def _number(path: Path, attrs: dict, name: str) -> float:
+    """Attribute `name` as a finite float, or a FlowFieldError that says what it is instead."""
+    value = attrs[name]
+    try:
+        number = float(np.asarray(value).item())
+    except (TypeError, ValueError):
+        number = None
+    if isinstance(value, str | bytes) or number is None or not math.isfinite(number):
+        raise FlowFieldError(f"{path}: attribute '{name}' is {value!r}, not a finite number")
+    if name in POSITIVE_ATTRS and number <= 0:
+        raise FlowFieldError(f"{path}: attribute '{name}' is {number:g}; it must be positive")
+    return number
+
+
+def _check_axis(path: Path, h5: h5py.File, name: str, start: float, step: float, count: int, what: str) -> None:
+    """A stored coordinate axis (x, y) or time axis (t), where present, must be start + k · step, k = 0 … count−1."""
+    if name not in h5:
+        return
+    axis = np.asarray(h5[name][...], dtype=np.float64).reshape(-1)
+    if axis.size != count:
+        raise FlowFieldError(f"{path}: '{name}' holds {axis.size} {what}, the fields {count}")
+    if count > 1 and not (np.diff(axis) > 0).all():
+        raise FlowFieldError(f"{path}: '{name}' is not strictly increasing")
+    want = start + np.arange(count) * step
+    worst = int(np.abs(axis - want).argmax())
+    if abs(axis[worst] - want[worst]) > COORDINATE_TOLERANCE * step:
+        raise FlowFieldError(
+            f"{path}: '{name}'[{worst}] = {axis[worst]:.6g} disagrees with the stored origin and spacing "
+            f"({start:.6g} + {worst} × {step:.6g} = {want[worst]:.6g})"
+        )
+
+
+def velocity_consistency(u: np.ndarray, v: np.ndarray, x: np.ndarray, y: np.ndarray, dx: float, dy: float,
+                         u_inf: float, wall_radius: float = 0.5) -> dict[str, float]:
+    """Cheap physical consistency of stored velocities (n_t, ny, nx) with an incompressible wake of free stream
+    `u_inf` along +x: the median u of the upstream-most column over U∞, and RMS ∇·(u, v) over the RMS velocity
+    gradient ``sqrt(mean(u_x² + u_y² + v_x² + v_y²) / 2)`` at interior nodes more than two cells from the cylinder's
+    wall (second-order central differences, at most `DIVERGENCE_SNAPSHOTS` snapshots)."""
+    step = max(1, math.ceil(u.shape[0] / DIVERGENCE_SNAPSHOTS))
+    us, vs = u[::step].astype(np.float32), v[::step].astype(np.float32)
+    ux = (us[:, 1:-1, 2:] - us[:, 1:-1, :-2]) / (2 * dx)
+    vx = (vs[:, 1:-1, 2:] - vs[:, 1:-1, :-2]) / (2 * dx)
+    uy = (us[:, 2:, 1:-1] - us[:, :-2, 1:-1]) / (2 * dy)
+    vy = (vs[:, 2:, 1:-1] - vs[:, :-2, 1:-1]) / (2 * dy)
+    away = np.hypot(x[None, 1:-1], y[1:-1, None]) > wall_radius + 2 * max(dx, dy)
+    div = (ux + vy)[:, away]
+    grad = math.sqrt(float(sum(np.square(g[:, away], dtype=np.float64).mean() for g in (ux, uy, vx, vy))) / 2)
+    rms_div = math.sqrt(float(np.square(div, dtype=np.float64).mean()))
+    return {"inflow_u_over_u_inf": float(np.median(u[:, :, 0])) / u_inf,
+            "relative_divergence": rms_div / grad if grad > 0 else 0.0}
+
+
+def _check_velocity(path: Path, u: np.ndarray, v: np.ndarray, x0: float, y0: float, dx: float, dy: float,
+                    attrs: dict) -> None:
+    """Refuse velocities inconsistent with an incompressible wake of the stored free stream (see
+    `velocity_consistency`); a message names which check failed, by how much, and the usual cause."""
+    ny, nx = u.shape[1:]
+    x, y = x0 + np.arange(nx) * dx, y0 + np.arange(ny) * dy
+    res = velocity_consistency(u, v, x, y, dx, dy, float(attrs["u_inf"]), float(attrs.get("cylinder_radius", 0.5)))
+    inflow = res["inflow_u_over_u_inf"]
+    if abs(inflow - 1.0) > INFLOW_TOLERANCE:
+        raise FlowFieldError(
+            f"{path}: the free stream on the inflow side (x = {x0:g}) is {inflow:.3g} U∞ (u_inf = {attrs['u_inf']}), "
+            f"not within {INFLOW_TOLERANCE:.0%} of U∞: velocities in other units (lattice units?), the wrong sign, "
+            f"u and v swapped, or a wrong u_inf attribute"
+        )
+    if res["relative_divergence"] > MAX_RELATIVE_DIVERGENCE:
+        raise FlowFieldError(
+            f"{path}: RMS ∇·(u, v) is {res['relative_divergence']:.3g} of the RMS velocity gradient (at most "
+            f"{MAX_RELATIVE_DIVERGENCE:g} for an incompressible flow): v with the wrong sign, u and v swapped, "
+            f"a wrong dx/dy, or fields from different snapshots"
+        )
+
+
 class FlowField:
     """Time-periodic 2-D flow on a uniform grid, held as one (n_t, ny, nx, C) tensor on a device.
 
@@ -223,28 +311,33 @@ class FlowField:
             if missing_attrs:
                 raise FlowFieldError(f"{path}: missing attributes {missing_attrs}")
             attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in h5.attrs.items()}
-            needed = {c for c in channels if c in STORED_CHANNELS} | (
-                {"u", "v"} if any(c in GRADIENT_CHANNELS for c in channels) else set()
-            )
+            numbers = {name: _number(path, attrs, name) for name in NUMERIC_ATTRS}
+            # u and v always: the swimmers are advected by them, and the physical checks below read them
+            needed = {c for c in channels if c in STORED_CHANNELS} | {"u", "v"}
             missing = sorted(n for n in needed if n not in h5)
             if missing:
                 raise FlowFieldError(f"{path}: missing datasets {missing} (has {sorted(h5.keys())})")
             arrays = {n: np.asarray(h5[n][...], dtype=np.float32) for n in sorted(needed)}
-        shapes = {n: a.shape for n, a in arrays.items()}
-        if len(set(shapes.values())) != 1 or len(next(iter(shapes.values()))) != 3:
-            raise FlowFieldError(f"{path}: fields must share one (n_t, ny, nx) shape, got {shapes}")
+            shapes = {n: a.shape for n, a in arrays.items()}
+            if len(set(shapes.values())) != 1 or len(next(iter(shapes.values()))) != 3:
+                raise FlowFieldError(f"{path}: fields must share one (n_t, ny, nx) shape, got {shapes}")
+            n_t, ny, nx = next(iter(shapes.values()))
+            dx, dy, dt = numbers["dx"], numbers["dy"], numbers["dt_snapshot"]
+            x0, y0 = numbers["x0"], numbers["y0"]
+            _check_axis(path, h5, "x", x0, dx, nx, "x coordinates")
+            _check_axis(path, h5, "y", y0, dy, ny, "y coordinates")
+            _check_axis(path, h5, "t", float(h5["t"][0]) if "t" in h5 and h5["t"].size else 0.0, dt, n_t,
+                        "snapshot times")
         for n, a in arrays.items():
             bad = ~np.isfinite(a)
             if bad.any():
                 raise FlowFieldError(f"{path}: dataset '{n}' holds {int(bad.sum())} NaN/Inf values")
-        n_t, ny, nx = next(iter(shapes.values()))
-        dx, dy, dt = float(attrs["dx"]), float(attrs["dy"]), float(attrs["dt_snapshot"])
-        x0, y0 = float(attrs["x0"]), float(attrs["y0"])
-        period = float(attrs["shedding_period"]) * int(attrs.get("n_periods", 1))
+        period = numbers["shedding_period"] * int(attrs.get("n_periods", 1))
         if abs(n_t * dt - period) > 1e-6 * period:
             raise FlowFieldError(
                 f"{path}: {n_t} snapshots × dt_snapshot {dt} = {n_t * dt} do not span the stored period {period}"
             )
+        _check_velocity(path, arrays["u"], arrays["v"], x0, y0, dx, dy, attrs)
         field = {c: torch.from_numpy(arrays[c]) for c in channels if c in arrays}
         if any(c in GRADIENT_CHANNELS for c in channels):
             u, v = torch.from_numpy(arrays["u"]), torch.from_numpy(arrays["v"])

@@ -120,7 +120,8 @@ def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: i
         o = res.failure_breakdown()
         rows.append({"swimmer": ablation.swimmer, "seed": int(path.stem.rsplit("_seed", 1)[1]),
                      "success_rate": res.success_rate, "exit": o["exit"], "collision": o["collision"],
-                     "timeout": o["timeout"], "episodes": res.episodes, "policy": str(path)})
+                     "timeout": o["timeout"], **res.end_breakdown(), "episodes": res.episodes,
+                     "policy": str(path)})
     Path(out).mkdir(parents=True, exist_ok=True)
     with open(Path(out) / "runs.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))

@@ -11,7 +11,21 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-from envs.navigation import FAILURE_NAMES, CylinderNavigationEnv
+from envs.navigation import EXIT, FAILURE_NAMES, TIMEOUT, CylinderNavigationEnv
+
+#: the edges of the navigation area (x_min, x_max, y_min, y_max) by name, in that order; code i + 1 in `exit_side`
+EXIT_SIDES = ("upstream", "downstream", "bottom", "top")
+#: a timed-out episode's loop is located by its mean position over its last LOOP_WINDOW steps
+LOOP_WINDOW = 50
+
+
+def exit_side(end: torch.Tensor, area: tuple[float, float, float, float]) -> torch.Tensor:
+    """Which edge of `area` each end position `(E, 2)` lies beyond: 1 … 4 for `EXIT_SIDES`, 0 inside. A position
+    beyond two edges (a corner) counts for the one it overshoots farthest."""
+    x0, x1, y0, y1 = area
+    over = torch.stack([x0 - end[:, 0], end[:, 0] - x1, y0 - end[:, 1], end[:, 1] - y1], dim=-1)
+    best, side = over.max(dim=-1)
+    return torch.where(best > 0, side + 1, torch.zeros_like(side))
 
 
 @dataclass
@@ -28,6 +42,9 @@ class EvaluationResult:
     trajectories: torch.Tensor  # (T + 1, K, 2) positions of the first K episodes, NaN after their end
     seed: int
     extra: dict = field(default_factory=dict)
+    end_position: torch.Tensor | None = None  # (E, 2) where each episode ended (an exit: just past the edge)
+    loop_centre: torch.Tensor | None = None  # (E, 2) mean position over the last LOOP_WINDOW steps (timeouts)
+    area: tuple[float, float, float, float] | None = None  # the navigation area the exits are judged against
 
     @property
     def episodes(self) -> int:
@@ -43,6 +60,40 @@ class EvaluationResult:
         for code, name in FAILURE_NAMES.items():
             if name != "none":
                 out[name] = float((self.failure == code).float().mean())
+        return out
+
+    def exit_sides(self) -> torch.Tensor:
+        """(E,) int64: 1 … 4 for the edge an exit crossed (`EXIT_SIDES`), 0 for every other episode."""
+        if self.end_position is None or self.area is None:
+            raise ValueError("this evaluation recorded no end positions")
+        side = exit_side(self.end_position, self.area)
+        return torch.where(self.failure == EXIT, side, torch.zeros_like(side))
+
+    def end_breakdown(self) -> dict[str, float]:
+        """Fraction of all episodes that exit through each edge: ``exit_upstream``, … (they sum to ``exit``)."""
+        side = self.exit_sides()
+        return {f"exit_{name}": float((side == i + 1).float().mean()) for i, name in enumerate(EXIT_SIDES)}
+
+    def ends(self) -> dict:
+        """Where the failures end, JSON-ready: per exit edge the fraction of all episodes and the 10/50/90 %
+        points of where along the edge it is crossed (y for the x edges, x for the y edges); for timeouts the
+        fraction and the 10/50/90 % points of their loop centres (x and y)."""
+        side, out = self.exit_sides(), {}
+        q = torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64)
+
+        def points(v: torch.Tensor) -> list[float] | None:
+            return [float(a) for a in torch.quantile(v.double(), q)] if v.numel() else None
+
+        for i, name in enumerate(EXIT_SIDES):
+            hit = side == i + 1
+            along = self.end_position[hit, 1 if i < 2 else 0]
+            out[f"exit_{name}"] = {"fraction": float(hit.float().mean()),
+                                   "along_edge_p10_p50_p90": points(along),
+                                   "along": "y" if i < 2 else "x"}
+        loops = self.loop_centre[self.failure == TIMEOUT] if self.loop_centre is not None else torch.zeros(0, 2)
+        out["timeout"] = {"fraction": float((self.failure == TIMEOUT).float().mean()),
+                          "loop_centre_x_p10_p50_p90": points(loops[:, 0]),
+                          "loop_centre_y_p10_p50_p90": points(loops[:, 1]), "loop_window_steps": LOOP_WINDOW}
         return out
 
     def trip_time_stats(self) -> dict[str, float]:
@@ -68,6 +119,7 @@ class EvaluationResult:
             "outcomes": self.failure_breakdown(),
             "trip_time_success": self.trip_time_stats(),
             "mean_return": float(self.episode_return.mean()),
+            **({"ends": self.ends(), "area": list(self.area)} if self.end_position is not None else {}),
             **self.extra,
         }
 
@@ -107,7 +159,7 @@ def evaluate(
     env.set_seed(seed)
     chunks = math.ceil(episodes / n)
     cols: dict[str, list[torch.Tensor]] = {
-        k: [] for k in ("success", "failure", "trip", "ret", "start", "target", "t0")
+        k: [] for k in ("success", "failure", "trip", "ret", "start", "target", "t0", "end", "loop")
     }
     traj_chunks: list[torch.Tensor] = []
     kept = 0
@@ -121,10 +173,13 @@ def evaluate(
             want = min(take, keep_trajectories - kept)
             path = [td["position"][:want].clone()] if want > 0 else []
             ret = torch.zeros(n, device=env.device)
-            for _ in range(env.config.max_steps):
+            # the last LOOP_WINDOW positions of every swimmer (a ring): a timed-out episode runs to the last step
+            recent = td["position"].unsqueeze(0).repeat(LOOP_WINDOW, 1, 1)
+            for step in range(env.config.max_steps):
                 td = policy(td)
                 nxt = env.step(td).get("next")
                 ret += nxt["reward"].reshape(-1)
+                recent[step % LOOP_WINDOW] = nxt["position"]
                 if want > 0:
                     p = nxt["position"][:want].clone()
                     path.append(p)
@@ -139,6 +194,8 @@ def evaluate(
             cols["start"].append(start[:take].to("cpu", copy=True))
             cols["target"].append(target[:take].to("cpu", copy=True))
             cols["t0"].append(t0[:take].to("cpu", copy=True))
+            cols["end"].append(s.position[:take].to("cpu", copy=True))
+            cols["loop"].append(recent.mean(0)[:take].to("cpu", copy=True))
             if want > 0:
                 traj = torch.stack(path).cpu()  # (steps + 1, want, 2)
                 steps = s.steps[:want].cpu()
@@ -165,4 +222,7 @@ def evaluate(
         cat("t0"),
         trajectories,
         seed,
+        end_position=cat("end"),
+        loop_centre=cat("loop"),
+        area=tuple(float(a) for a in env.config.area),
     )

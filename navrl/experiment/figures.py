@@ -2,9 +2,9 @@
 
 * one run's, logged while it trains (`navrl.experiment.run`): heading field, training curve, evaluation paths;
 * runs compared from their TensorBoard files (`recipes/plot_runs.py`): learning curves;
-* the reproduction study's six, the ``fig_*`` functions (`recipes/reproduce.py`): (a) training curves, (b) success
-  rates beside the letter's and the published ones, (c) example trajectories, (d) heading fields, (e) a path in the
-  wake's moving frame, (f) periodic-evaluation curves;
+* the reproduction study's seven, the ``fig_*`` functions (`recipes/reproduce.py`): (a) training curves, (b)
+  success rates beside the letter's and the published ones, (c) example trajectories, (d) heading fields, (e) a
+  path in the wake's moving frame, (f) periodic-evaluation curves, (g) where the failures end;
 * RL against the time-optimal paths (`recipes/compare_optimal.py`) and the naive swimmer's task sensitivity
   (`recipes/naive_sensitivity.py`).
 
@@ -24,11 +24,11 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from envs.flow import FlowField
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import COLLISION, TIMEOUT, CylinderNavigationEnv, NavigationConfig
 from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, draw_flow, plot_trajectories, pyplot
 from navrl.planning import cylinder_of, extract_path
 
-from .evaluation import EvaluationResult
+from .evaluation import EXIT_SIDES, EvaluationResult
 from .monitor import EpisodeRecord
 from .published_results import LABELS, LETTER, PUBLISHED, letter_for, published_for
 from .wake_analysis import WAKE_BAND
@@ -36,9 +36,9 @@ from .wake_analysis import WAKE_BAND
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-__all__ = ["fig_evaluation_curves", "fig_heading_fields", "fig_noise_robustness", "fig_success_rates",
-           "fig_training_curves", "fig_trajectories", "fig_wake_frame", "heading_field", "plot_evaluation",
-           "plot_heading_field", "plot_learning_curves", "plot_training_curve", "read_scalars"]
+__all__ = ["fig_episode_ends", "fig_evaluation_curves", "fig_heading_fields", "fig_noise_robustness",
+           "fig_success_rates", "fig_training_curves", "fig_trajectories", "fig_wake_frame", "heading_field",
+           "plot_evaluation", "plot_heading_field", "plot_learning_curves", "plot_training_curve", "read_scalars"]
 
 
 @torch.no_grad()
@@ -238,6 +238,53 @@ def fig_trajectories(results: dict[str, tuple[EvaluationResult, str]], flow: Flo
         k = min(30, res.trajectories.shape[1])
         plot_trajectories(flow, res.trajectories[:, :k].numpy(), res.success[:k].numpy(), res.target[:k].numpy(),
                           0.0, task, ax=ax, title=f"{LABELS.get(name, name)}: {res.success_rate:.1%} success {note}")
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    return fig
+
+
+#: marker colour of each exit edge in `fig_episode_ends`
+EXIT_COLORS = {"upstream": "tab:purple", "downstream": "tab:red", "bottom": "tab:blue", "top": "tab:orange"}
+
+
+def fig_episode_ends(results: dict[str, list[EvaluationResult]], flow: FlowField, task: NavigationConfig,
+                     cols: int = 2, panel: tuple[float, float] = (6.4, 5.0), max_points: int = 4000) -> Figure:
+    """Where each swimmer's failures end, over the vorticity field: every exit's end point (just past the edge it
+    crossed, coloured by edge), every timeout's loop centre (black ×) and every collision (grey); one panel per
+    swimmer (all its runs' evaluations pooled), titled with the share of each ending."""
+    plt = pyplot()
+    n = len(results)
+    cols = min(n, cols)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(panel[0] * cols, panel[1] * rows), squeeze=False)
+    gen = torch.Generator().manual_seed(0)
+    for ax, (name, group) in zip(axes.flat, results.items(), strict=False):
+        draw_flow(ax, flow, 0.0, task, alpha=0.45)
+        end = torch.cat([r.end_position for r in group])
+        loop = torch.cat([r.loop_centre for r in group])
+        side = torch.cat([r.exit_sides() for r in group])
+        failure = torch.cat([r.failure for r in group])
+        keep = torch.randperm(len(end), generator=gen)[:max_points]  # a uniform subset keeps the shares
+        end, loop, side, failure = end[keep], loop[keep], side[keep], failure[keep]
+        shares = []
+        for i, edge in enumerate(EXIT_SIDES):
+            hit = side == i + 1
+            if hit.any():
+                ax.scatter(end[hit, 0], end[hit, 1], s=4, color=EXIT_COLORS[edge], label=f"exit {edge}")
+            shares.append(f"{edge} {hit.float().mean():.0%}")
+        timeout, collision = failure == TIMEOUT, failure == COLLISION
+        if timeout.any():
+            ax.scatter(loop[timeout, 0], loop[timeout, 1], s=10, marker="x", color="k", linewidths=0.6,
+                       label="timeout (loop centre)")
+        if collision.any():
+            ax.scatter(end[collision, 0], end[collision, 1], s=6, color="0.5", label="collision")
+        x0, x1, y0, y1 = task.area
+        ax.set_xlim(x0 - 1.0, x1 + 1.0)
+        ax.set_ylim(y0 - 1.0, y1 + 1.0)
+        ax.legend(loc="lower right", fontsize=7, markerscale=2)
+        ax.set_title(f"{LABELS.get(name, name)} ({len(group)} runs): exits {', '.join(shares)}; "
+                     f"timeouts {timeout.float().mean():.0%}", fontsize=8)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     fig.tight_layout()

@@ -26,7 +26,7 @@ from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name, 
 
 from .checkpoint import load_checkpoint
 from .config import EVAL_SEED, SwimmerConfig
-from .evaluation import EvaluationResult, evaluate
+from .evaluation import EXIT_SIDES, EvaluationResult, evaluate
 from .export import load_policy, tensorboard_scalars
 from .monitor import ResumableTensorboardLogger
 from .policies import naive_policy
@@ -138,7 +138,8 @@ def evaluate_runs(configs: dict[str, list[SwimmerConfig]], runs_dir: Path, episo
             records.setdefault(swimmer, []).append((cfg.seed, returns))
             tt = res.trip_time_stats()["mean"]
             rows.append({"swimmer": swimmer, "seed": cfg.seed, "run": cfg.run_name,
-                         "success_rate": res.success_rate, "outcomes": res.failure_breakdown(),
+                         "success_rate": res.success_rate,
+                         "outcomes": {**res.failure_breakdown(), **res.end_breakdown()},
                          "trip_time_mean": tt if math.isfinite(tt) else None,
                          "evaluation_episodes": res.episodes, "training_episodes": summary["episodes"],
                          "transitions": summary["frames"], "gradient_steps": summary["gradient_steps"],
@@ -257,14 +258,16 @@ def write_tables(out: Path, runs: list[dict], table: dict[str, dict], task: str 
     published values of the task, blank where the texts give none)."""
     with open(out / "runs.csv", "w", newline="") as fh:
         w = csv.writer(fh)
+        sides = [f"exit_{name}" for name in EXIT_SIDES]
         w.writerow(["swimmer", "seed", "success_rate", "exit", "collision", "timeout", "trip_time_mean",
-                    "training_episodes", "transitions", "gradient_steps"])
+                    "training_episodes", "transitions", "gradient_steps", *sides])
         for r in runs:
             o = r["outcomes"]
             w.writerow([r["swimmer"], r["seed"], f"{r['success_rate']:.5f}", f"{o['exit']:.5f}",
                         f"{o['collision']:.5f}", f"{o['timeout']:.5f}",
                         "" if r["trip_time_mean"] is None else f"{r['trip_time_mean']:.3f}",
-                        r["training_episodes"], r["transitions"], r["gradient_steps"]])
+                        r["training_episodes"], r["transitions"], r["gradient_steps"],
+                        *("" if o.get(k) is None else f"{o[k]:.5f}" for k in sides)])
     letter, published, gaps = letter_for(task), published_for(task), versus_published(table, task)
     with open(out / "swimmers.csv", "w", newline="") as fh:
         w = csv.writer(fh)
