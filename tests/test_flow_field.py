@@ -276,6 +276,7 @@ def test_sample_keeps_batch_shape_and_dict_view():
 
 
 @pytest.mark.numerics
+@pytest.mark.inductor
 def test_compiled_kernel_matches_eager():
     eager, compiled = _flow(33, 25, n_t=8), _flow(33, 25, n_t=8, compile=True)
     g = torch.Generator().manual_seed(3)

@@ -15,7 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
+import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from datetime import timedelta
 from functools import partial
 from typing import Any
 
@@ -26,11 +30,42 @@ from torchrl.collectors import Collector
 from .local_collectors import RESTART_SEED_STRIDE, CollectorWorkerError, iterate_generations
 from .ray_runtime import RayRuntime
 
-__all__ = ["CPUS_PER_WORKER", "CollectorWorkerError", "RayCollectorGroup", "RayWorkerCollector", "WorkerTag"]
+__all__ = ["CPUS_PER_WORKER", "DEFAULT_CONNECT_TIMEOUT", "CollectorWorkerError", "RayCollectorGroup",
+           "RayWorkerCollector", "WorkerTag", "weight_sync_deadline"]
 
 log = logging.getLogger(__name__)
 
 CPUS_PER_WORKER = 1  # one env batch and one policy copy per collector actor: single-threaded work
+#: default of `--ray-connect-timeout`: seconds for every worker to join the weight sync (see `weight_sync_deadline`)
+DEFAULT_CONNECT_TIMEOUT = 300.0
+#: seconds each worker sleeps before it joins the weight sync: 0, except to rehearse a slow worker (the tests)
+JOIN_DELAY = 0.0
+
+
+@contextmanager
+def weight_sync_deadline(seconds: float) -> Iterator[None]:
+    """Give TorchRL's Ray weight sync `seconds` instead of its fixed 60 s to connect, in this process.
+
+    Why: `RayWeightSyncScheme` builds a gloo process group whose rendezvous (a TCP store) waits
+    ``torchrl.weight_update._ray._DIST_TIMEOUT`` = 60 s for every rank. Each worker joins only after its actor
+    has started and it has read the rendezvous from a second, freshly started Ray actor; on a busy 2-core machine
+    that start alone was measured at 135 s, on a cluster a worker scheduled late is ordinary, and the run died
+    with ``DistStoreError: wait timeout after 60000ms``. TorchRL exposes no setting for it, so this replaces the
+    module's value for the block (the driver here; each worker in `RayWorkerCollector`). A TorchRL without that
+    value leaves the deadline as it is, with a warning.
+    """
+    import torchrl.weight_update._ray as ray_scheme
+
+    old = getattr(ray_scheme, "_DIST_TIMEOUT", None)
+    if old is None:
+        log.warning("torchrl.weight_update._ray has no _DIST_TIMEOUT: --ray-connect-timeout is not applied")
+        yield
+        return
+    ray_scheme._DIST_TIMEOUT = timedelta(seconds=seconds)
+    try:
+        yield
+    finally:
+        ray_scheme._DIST_TIMEOUT = old
 ENDLESS = 2**62  # RayCollector (TorchRL 0.15) treats total_frames=-1 as "zero frames", not as endless
 
 
@@ -64,6 +99,20 @@ class RayWorkerCollector(Collector):
     Why: Ray prefixes every line an actor prints with the actor's ``repr``, and ``Collector``'s is the whole
     env-and-policy tree (about 30 lines per log line).
     """
+
+    def __init__(self, *args, weight_sync_timeout: float | None = None, join_delay: float = 0.0, **kwargs) -> None:
+        if weight_sync_timeout is not None:  # this actor's own waits in the rendezvous (see weight_sync_deadline)
+            import torchrl.weight_update._ray as ray_scheme
+
+            if hasattr(ray_scheme, "_DIST_TIMEOUT"):
+                ray_scheme._DIST_TIMEOUT = timedelta(seconds=weight_sync_timeout)
+        self._join_delay = float(join_delay)
+        super().__init__(*args, **kwargs)
+
+    def _connect_weights_scheme(self, *args, **kwargs) -> None:
+        if self._join_delay > 0:  # rehearsing a worker that reaches the rendezvous late (JOIN_DELAY)
+            time.sleep(self._join_delay)
+        return super()._connect_weights_scheme(*args, **kwargs)
 
     def __repr__(self) -> str:
         # the WorkerTag post-processing knows the worker (TorchRL's Ray collector leaves `worker_idx` unset)
@@ -104,6 +153,9 @@ class RayCollectorGroup:
         address: Ray cluster address (``"auto"``, ``"host:6379"``); ``None`` starts a local instance that
             :meth:`shutdown` stops.  A process that already initialised Ray keeps its instance.
         max_restarts: group rebuilds allowed after worker deaths; ``0`` stops the run at the first death.
+        connect_timeout: seconds the driver and the workers wait for every worker to join the weight sync, at the
+            start and after each restart (``--ray-connect-timeout``; TorchRL's own is 60 s). A worker that does
+            not join in time stops the run with :class:`CollectorWorkerError` naming it and the wait.
         name: prefix of the actors' names (``<name>/g<generation>/w<worker>``, see ``ray list actors``).
     """
 
@@ -118,8 +170,11 @@ class RayCollectorGroup:
         sync: bool = False,
         address: str | None = None,
         max_restarts: int = 3,
+        connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
         name: str = "navrl",
     ) -> None:
+        if not connect_timeout > 0:
+            raise ValueError(f"--ray-connect-timeout must be a positive number of seconds, got {connect_timeout}")
         if num_workers < 1:
             raise ValueError("the Ray backend needs at least one collector worker (--workers >= 1)")
         if sync and frames_per_batch % num_workers:
@@ -127,7 +182,7 @@ class RayCollectorGroup:
                              f"{num_workers} workers: make it a multiple of --workers")
         self.env_factory, self.policy = env_factory, policy
         self.num_workers, self.frames_per_batch, self.seed, self.sync = num_workers, frames_per_batch, seed, sync
-        self.max_restarts, self.name = max_restarts, name
+        self.max_restarts, self.name, self.connect_timeout = max_restarts, name, float(connect_timeout)
         self.restarts = 0
         self.failures: list[str] = []  # Ray's error for each worker death, in order
         self.generation = 0
@@ -159,9 +214,38 @@ class RayCollectorGroup:
         return f"{self.name}/g{self.generation if generation is None else generation}/w{worker}"
 
     def _build(self):
-        from torchrl.weight_update import RayWeightSyncScheme
 
         g, n = self.generation, self.num_workers
+        started = time.monotonic()
+        try:
+            with weight_sync_deadline(self.connect_timeout):
+                collector = self._connect(g, n)
+        except Exception as err:  # DistStoreError, gloo timeouts, or either raised in a worker (a RayTaskError)
+            if not _is_rendezvous_timeout(err):
+                raise
+            raise CollectorWorkerError(
+                f"Ray collector {self._rank_name(err)} did not join the weight sync within {self.connect_timeout:g} s "
+                f"(--ray-connect-timeout; waited {time.monotonic() - started:.0f} s in all for the workers to start, "
+                f"build their envs and reach the rendezvous): on a busy machine or a slow cluster raise "
+                f"--ray-connect-timeout") from err
+        self._last_workers = None
+        # the actors' ids, kept here: TorchRL's collector may already have dropped its handles when an error is
+        # reported, and the report must still name the worker
+        self._actor_ids = [handle._actor_id.hex() for handle in collector.remote_collectors]
+        return collector
+
+    def _rank_name(self, err: BaseException) -> str:
+        """The worker a rendezvous timeout names (its key ends in the missing rank, worker = rank − 1)."""
+        match = re.search(r"keys: \S*/(\d+)\b", str(err))
+        if match and 1 <= int(match.group(1)) <= self.num_workers:
+            w = int(match.group(1)) - 1
+            return f"worker {w} ({self.actor_name(w)})"
+        return f"workers ({self.actor_name(0).rsplit('/', 1)[0]}/w*)"
+
+    def _connect(self, g: int, n: int):
+        """TorchRL's Ray collector for generation `g`: the actors, their weight sync joined, the weights pushed."""
+        from torchrl.weight_update import RayWeightSyncScheme
+
         collector = Collector(
             [partial(self.env_factory, seed=self.worker_seed(w, g)) for w in range(n)],
             self.policy,
@@ -172,7 +256,8 @@ class RayCollectorGroup:
             device="cpu",  # the actors need no GPU; the weight sync (gloo) moves tensors to the CPU anyway
             backend_options={
                 "collector_class": RayWorkerCollector,
-                "collector_kwargs": [{"postproc": WorkerTag(w, n, g), "auto_register_policy_transforms": False}
+                "collector_kwargs": [{"postproc": WorkerTag(w, n, g), "auto_register_policy_transforms": False,
+                                      "weight_sync_timeout": self.connect_timeout, "join_delay": JOIN_DELAY}
                                      for w in range(n)],
                 # max_restarts=0: a Ray-restarted actor would come back outside the weight-sync group
                 "remote_configs": [{"num_cpus": CPUS_PER_WORKER, "name": self.actor_name(w, g), "max_restarts": 0}
@@ -186,10 +271,6 @@ class RayCollectorGroup:
         except BaseException:
             collector.shutdown()
             raise
-        self._last_workers = None
-        # the actors' ids, kept here: TorchRL's collector may already have dropped its handles when an error is
-        # reported, and the report must still name the worker
-        self._actor_ids = [handle._actor_id.hex() for handle in collector.remote_collectors]
         return collector
 
     # -- the loop's interface --------------------------------------------------------------------------------
@@ -287,3 +368,9 @@ class RayCollectorGroup:
         self.restarts += 1
         self.generation += 1
         self._collector = self._build()
+
+
+def _is_rendezvous_timeout(err: BaseException) -> bool:
+    """A weight-sync rendezvous that ran out of time (the store's or gloo's wait), not another runtime error."""
+    text = str(err)
+    return "DistStoreError" in type(err).__name__ or "wait timeout" in text or "timed out" in text.lower()

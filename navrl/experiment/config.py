@@ -49,6 +49,9 @@ class SwimmerConfig:
                                                     "choices": ("local", "ray")})
     ray_address: str = field(default="", metadata={"help": "Ray cluster to join (auto, <head-ip>:6379); empty: a "
                                                            "local Ray instance starts and stops with the run"})
+    ray_connect_timeout: float = field(default=300.0, metadata={
+        "help": "seconds the Ray driver and workers wait for every collector worker to join the weight sync (start "
+                "its process, import torch, build its env, reach the rendezvous); TorchRL's own deadline is 60 s"})
     max_restarts: int = field(default=3, metadata={"help": "times the collectors (local processes or Ray workers) are "
                                                            "rebuilt after a worker dies; 0 stops the run at the first "
                                                            "death"})

@@ -106,7 +106,8 @@ def make_collector(cfg: SwimmerConfig, policy, seed: int):
         return RayCollectorGroup(env_fn, policy,
                                  num_workers=cfg.workers, frames_per_batch=cfg.frames_per_batch, seed=seed,
                                  sync=cfg.sync_collector, address=cfg.ray_address or None,
-                                 max_restarts=cfg.max_restarts, name=f"navrl/{cfg.run_name}")
+                                 max_restarts=cfg.max_restarts, connect_timeout=cfg.ray_connect_timeout,
+                                 name=f"navrl/{cfg.run_name}")
     kwargs = dict(frames_per_batch=cfg.frames_per_batch, total_frames=-1, auto_register_policy_transforms=False)
     if cfg.workers == 0:
         return Collector(partial(make_env, cfg.sensors, cfg.envs_per_worker, seed, **env_kw), policy, **kwargs)

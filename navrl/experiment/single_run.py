@@ -65,7 +65,10 @@ def _train(cfg: SwimmerConfig, task, run: Run) -> dict:
 
     # 5. directory, config file, logger, evaluation schedule; 6. collector (seeded anew on each resume)
     run.open()
-    collector = make_collector(cfg, ac.policy, seed=run.collector_seed)
+    try:
+        collector = make_collector(cfg, ac.policy, seed=run.collector_seed)
+    except CollectorWorkerError as err:  # e.g. a Ray worker that did not join within --ray-connect-timeout
+        raise run.stopped(err) from err
 
     def save() -> None:
         run.save(ac.net, trainer.state_dict(network=False), rng_state())  # the network is saved as the policy
