@@ -65,7 +65,11 @@ def test_minimal_study_writes_every_output(tmp_path):
         rows = {r["swimmer"]: r for r in csv.DictReader(fh)}
     assert float(rows["vorticity"]["letter_percent"]) == 47.2 and float(rows["naive"]["letter_percent"]) == 1.2
     with open(out / "runs.csv") as fh:
-        assert len(list(csv.DictReader(fh))) == 6
+        run_rows = list(csv.DictReader(fh))
+    assert len(run_rows) == 6
+    for r in run_rows:  # where the exits went: the four edges add up to the exit share
+        sides = [float(r[f"exit_{e}"]) for e in ("upstream", "downstream", "bottom", "top")]
+        assert math.isclose(sum(sides), float(r["exit"]), abs_tol=1e-4)
     # what is committed of the runs: policies (with their task), summaries, every training episode, evaluations
     names = {r["run"] for r in data["runs"]}
     assert {f.stem for f in (out / "policies").glob("*.pt")} == names

@@ -138,8 +138,8 @@ def evaluate_runs(configs: dict[str, list[SwimmerConfig]], runs_dir: Path, episo
             records.setdefault(swimmer, []).append((cfg.seed, returns))
             tt = res.trip_time_stats()["mean"]
             rows.append({"swimmer": swimmer, "seed": cfg.seed, "run": cfg.run_name,
-                         "success_rate": res.success_rate,
-                         "outcomes": {**res.failure_breakdown(), **res.end_breakdown()},
+                         "success_rate": res.success_rate, "outcomes": res.failure_breakdown(),
+                         "exit_sides": res.end_breakdown(),
                          "trip_time_mean": tt if math.isfinite(tt) else None,
                          "evaluation_episodes": res.episodes, "training_episodes": summary["episodes"],
                          "transitions": summary["frames"], "gradient_steps": summary["gradient_steps"],
@@ -267,7 +267,8 @@ def write_tables(out: Path, runs: list[dict], table: dict[str, dict], task: str 
                         f"{o['collision']:.5f}", f"{o['timeout']:.5f}",
                         "" if r["trip_time_mean"] is None else f"{r['trip_time_mean']:.3f}",
                         r["training_episodes"], r["transitions"], r["gradient_steps"],
-                        *("" if o.get(k) is None else f"{o[k]:.5f}" for k in sides)])
+                        *("" if r.get("exit_sides", {}).get(k) is None else f"{r['exit_sides'][k]:.5f}"
+                          for k in sides)])
     letter, published, gaps = letter_for(task), published_for(task), versus_published(table, task)
     with open(out / "swimmers.csv", "w", newline="") as fh:
         w = csv.writer(fh)
