@@ -106,13 +106,9 @@ class RayWorkerCollector(Collector):
 
             if hasattr(ray_scheme, "_DIST_TIMEOUT"):
                 ray_scheme._DIST_TIMEOUT = timedelta(seconds=weight_sync_timeout)
-        self._join_delay = float(join_delay)
+        if join_delay > 0:  # rehearsing a worker that reaches the rendezvous late (JOIN_DELAY)
+            _delay_joining(float(join_delay))
         super().__init__(*args, **kwargs)
-
-    def _connect_weights_scheme(self, *args, **kwargs) -> None:
-        if self._join_delay > 0:  # rehearsing a worker that reaches the rendezvous late (JOIN_DELAY)
-            time.sleep(self._join_delay)
-        return super()._connect_weights_scheme(*args, **kwargs)
 
     def __repr__(self) -> str:
         # the WorkerTag post-processing knows the worker (TorchRL's Ray collector leaves `worker_idx` unset)
@@ -374,3 +370,23 @@ def _is_rendezvous_timeout(err: BaseException) -> bool:
     """A weight-sync rendezvous that ran out of time (the store's or gloo's wait), not another runtime error."""
     text = str(err)
     return "DistStoreError" in type(err).__name__ or "wait timeout" in text or "timed out" in text.lower()
+
+
+def _delay_joining(seconds: float) -> None:
+    """In this worker's process, sleep `seconds` before joining the weight-sync rendezvous (`JOIN_DELAY`).
+
+    TorchRL joins from more than one place (an explicit connect call from the driver, or the worker's first
+    weight receive), so the delay wraps the one step all of them take: the transport's receiver set-up."""
+    from torchrl.weight_update._ray import RayTransport
+
+    join = RayTransport.setup_connection_and_weights_on_receiver
+    if getattr(join, "_navrl_delayed", False):
+        return
+
+    def delayed(self, *args, **kwargs):
+        if not self._dist_initialized:
+            time.sleep(seconds)
+        return join(self, *args, **kwargs)
+
+    delayed._navrl_delayed = True
+    RayTransport.setup_connection_and_weights_on_receiver = delayed
