@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{path.stem:18s} success {res.success_rate:6.1%}  exits " +
               "  ".join(f"{name} {o[f'exit_{name}']:5.1%}" for name in EXIT_SIDES) +
               f"  timeout {res.failure_breakdown()['timeout']:5.1%}" +
-              ("" if want is None or want == res.success_rate else
+              ("" if want is None or round((res.success_rate - want) * res.episodes) == 0 else
                f"  ({round((res.success_rate - want) * res.episodes):+d} successes against runs.csv)"))
         if rows:
             for r in rows:

@@ -54,14 +54,18 @@ def _kill_after_checkpoint(ckpt: Path, actor_name: str, min_episodes: int, out: 
     import ray
 
     def kill():
-        deadline = time.time() + 240
-        while time.time() < deadline:
+        # no short deadline: with both cores busy the run's first checkpoint was seen to take over 240 s; a run that
+        # ends first (its summary written) is left alone, and the test then says the worker was not killed
+        deadline = time.time() + 1200
+        while time.time() < deadline and not (ckpt.parent / "summary.json").exists():
             try:
                 if ckpt.exists() and load_checkpoint(ckpt)["record"]["returns"].numel() >= min_episodes:
                     break
             except Exception:  # noqa: BLE001 -- the file is being replaced; read it again
                 pass
             time.sleep(0.05)
+        if not ckpt.exists() or (ckpt.parent / "summary.json").exists():
+            return
         out["episodes_at_kill"] = load_checkpoint(ckpt)["record"]["returns"].numel()
         ray.kill(ray.get_actor(actor_name), no_restart=True)
         out["killed"] = True
