@@ -91,7 +91,7 @@ def compare_runs(single_dir: Path, stacked_dir: Path, cfg: SwimmerConfig) -> Non
     a = load_checkpoint(single_dir / cfg.run_name / "checkpoint.pt", kind="training")
     b = load_checkpoint(stacked_dir / cfg.run_name / "checkpoint.pt", kind="training")
     assert b["stacked"] and "stacked" not in a
-    for key in ("record", "policy", "trainer", "rng", "resumes"):
+    for key in ("record", "policy", "learner", "rng", "resumes"):
         assert_same(a[key], b[key], f"{cfg.run_name}/{key}", RUN_RTOL)
     sa = json.loads((single_dir / cfg.run_name / "summary.json").read_text())
     sb = json.loads((stacked_dir / cfg.run_name / "summary.json").read_text())
@@ -163,7 +163,7 @@ def test_a_resumed_run_drops_the_episodes_in_flight(tmp_path):
     cfg = SwimmerConfig(sensors="velocity", seed=2, episodes=50, out_dir=str(tmp_path), **TINY)
     train(cfg)
     saved = load_checkpoint(tmp_path / cfg.run_name / "checkpoint.pt", kind="training")
-    assert len(saved["trainer"]["buffer"]["_writer"]["staging"]) > 0  # the checkpoint has episodes in flight
+    assert len(saved["learner"]["buffer"]["_writer"]["staging"]) > 0  # the checkpoint has episodes in flight
     resumed = dataclasses.replace(cfg, episodes=200, resume=True)
     trainer = MultiRunTrainer([resumed])
     try:

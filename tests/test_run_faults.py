@@ -158,9 +158,9 @@ def test_a_non_finite_step_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_
     saved: list[dict] = []
     real_save = Run.save
 
-    def save(self, net, *args, **kwargs):
-        real_save(self, net, *args, **kwargs)
-        saved.append({k: v.clone() for k, v in net.state_dict().items()})
+    def save(self, payload, *args, **kwargs):
+        real_save(self, payload, *args, **kwargs)
+        saved.append({k: v.clone() for k, v in payload["net"].items()})
 
     monkeypatch.setattr(Run, "save", save)
     _poison_after(monkeypatch, good_samples=1500)
@@ -172,7 +172,7 @@ def test_a_non_finite_step_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_
     net = state["policy"]["net"]
     assert all(torch.isfinite(v).all() for v in net.values())
     assert all(torch.equal(net[k], saved[-1][k]) for k in net), "the checkpoint is the last good save"
-    assert state["trainer"]["steps_done"] < 1500
+    assert state["learner"]["steps_done"] < 1500
 
 
 def test_skip_mode_drops_the_poisoned_minibatches_and_counts_them(tmp_path, monkeypatch):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -116,3 +117,36 @@ def test_sigkill_then_resume_continues_without_gaps(tmp_path):
     steps = [s for s, _ in tags["episode/reward"]]
     assert steps == list(range(1, len(steps) + 1)), "gap or duplicate in the resumed curve"
     assert len(steps) == summary["episodes"]
+
+
+def test_a_wall_clock_budget_stops_the_run_and_its_summary_says_so(tmp_path):
+    cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), **{**TINY, "episodes": 10**6, "max_minutes": 0.1})
+    summary = train(cfg)
+    assert summary["stopped_by"] == "wall clock: 0.1 min" and 0 < summary["episodes"] < 10**6
+    assert 6.0 <= summary["wall_seconds"] < 60.0
+    assert "stopped before its episode budget by wall clock" in summary_text(summary, tmp_path)
+    # resumed with the same budget it is finished; with a larger one it trains on
+    again = train(dataclasses.replace(cfg, resume=True))
+    assert again["episodes"] == summary["episodes"]
+    more = train(dataclasses.replace(cfg, resume=True, max_minutes=0.2))
+    assert more["episodes"] > summary["episodes"] and more["wall_seconds"] >= 12.0
+
+
+def test_stop_at_success_ends_the_run_after_the_evaluation_that_reaches_it(tmp_path, monkeypatch):
+    import navrl.experiment.run as run_module
+
+    real = run_module.evaluate
+    calls = []
+
+    def evaluate(env, policy, episodes, seed):  # the second periodic evaluation reaches the success asked for
+        res = real(env, policy, episodes, seed=seed)
+        calls.append(res)
+        res.success.fill_(len(calls) >= 2)
+        return res
+
+    monkeypatch.setattr(run_module, "evaluate", evaluate)
+    cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), **{**TINY, "episodes": 10**6, "eval_every": 30,
+                                                                      "stop_at_success": 0.95})
+    summary = train(cfg)
+    assert summary["stopped_by"].startswith("success: 100.0% at the evaluation of episode")
+    assert 60 <= summary["episodes"] < 90, "stopped at the batch after the second evaluation"

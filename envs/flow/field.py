@@ -11,14 +11,11 @@ import math
 from collections.abc import Callable, Sequence
 from importlib import resources
 from pathlib import Path
-from typing import Literal
 
 import h5py
 import numpy as np
 import torch
 
-#: `FlowField.load`'s default `area`: the navigation task's (`envs.navigation.NavigationConfig().area`)
-TASK_AREA = "task"
 STORED_CHANNELS = ("u", "v", "omega", "p")
 GRADIENT_CHANNELS = ("dudx", "dudy", "dvdx", "dvdy")
 REQUIRED_ATTRS = ("format_version", "re", "u_inf", "x0", "y0", "dx", "dy", "dt_snapshot", "shedding_period")
@@ -282,16 +279,15 @@ class FlowField:
         cls,
         path: str | Path | None = None,
         channels: Sequence[str] = ("u", "v", "omega"),
-        area: tuple[float, float, float, float] | Literal["task"] | None = TASK_AREA,
+        area: tuple[float, float, float, float] | None = None,
         device: torch.device | str = "cpu",
         compile: bool = False,
     ) -> FlowField:
         """Load a dataset (the packaged Re = 400 wake if `path` is None) and check it.
 
         `channels` may name stored fields (u, v, omega, p) and velocity gradients (dudx, dudy, dvdx, dvdy), which
-        are computed here by second-order central differences. `area` (x_min, x_max, y_min, y_max) must lie inside
-        the grid: by default the navigation task's area (the letter's; a custom task's env checks its own); pass
-        None to skip that check.
+        are computed here by second-order central differences. `area` (x_min, x_max, y_min, y_max), if given, must lie
+        inside the grid (the navigation env passes its task's area; a flow knows no task).
         """
         path = Path(path) if path is not None else default_dataset_path()
         if not path.exists():
@@ -351,12 +347,6 @@ class FlowField:
         data = torch.stack([field[c] for c in channels], dim=-1)
         flow = cls(data.to(device), channels, x0, y0, dx, dy, dt, attrs=attrs, compile=compile)
         flow.attrs["path"] = str(path)
-        if isinstance(area, str):
-            if area != TASK_AREA:
-                raise FlowFieldError(f"area must be (x_min, x_max, y_min, y_max), {TASK_AREA!r} or None, got {area!r}")
-            from ..navigation.config import NavigationConfig  # here, not at the top: envs.navigation imports us
-
-            area = NavigationConfig().area
         if area is not None:
             flow.check_covers(area)
         return flow

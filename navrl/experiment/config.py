@@ -9,23 +9,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from typing import ClassVar
 
 from envs.navigation import TASKS, NavigationConfig, task_preset
 
-__all__ = ["EVAL_SEED", "PAPER", "SwimmerConfig", "parse_args", "task_of"]
+__all__ = ["EVAL_SEED", "PAPER", "RunConfig", "SwimmerConfig", "parse_args", "task_of"]
 
 EVAL_SEED = 20_210_412  # distinct from every training seed; the same as recipes/evaluate.py
 
 
 @dataclass
-class SwimmerConfig:
-    """Every hyper-parameter of one training run.
+class RunConfig:
+    """What every training run needs whatever learns it: the swimmer and task, collection, evaluation, logging,
+    checkpoints and where it runs.  A learner's config adds its own hyper-parameters (`SwimmerConfig` for V-RACER,
+    the SAC and PPO recipes' configs); `ALGORITHM` names the learner in checkpoints and exported policies."""
 
-    Defaults: the letter's task and network, with four V-RACER values tuned so that a velocity swimmer trains in
-    about half an hour on two CPU cores (lr, N, N_min and F; see docs/training.md).  `--paper` restores
-    the letter's values (`PAPER`) for all four.
-    """
+    ALGORITHM: ClassVar[str] = ""
 
     # what is trained
     sensors: str = field(default="velocity", metadata={"help": "sensor set (see docs/environment.md, sensor sets)"})
@@ -38,6 +38,10 @@ class SwimmerConfig:
                                                                  "training, × each channel's scale (U∞ for u, v; RMS "
                                                                  "ω for ω); evaluations stay noise-free"})
     episodes: int = field(default=20_000, metadata={"help": "training episodes"})
+    max_minutes: float = field(default=0.0, metadata={"help": "stop once the run has trained this many minutes of "
+                                                              "wall clock, over all its sessions (0: no limit)"})
+    stop_at_success: float = field(default=0.0, metadata={"help": "stop after a periodic evaluation reaches this "
+                                                                  "success rate, e.g. 0.95 (0: train the budget)"})
     seed: int = field(default=0, metadata={"help": "seed of the network, the memory's sampling and the envs"})
     # collection
     workers: int = field(default=1, metadata={"help": "collector processes; 0 collects in the training process"})
@@ -55,28 +59,9 @@ class SwimmerConfig:
     max_restarts: int = field(default=3, metadata={"help": "times the collectors (local processes or Ray workers) are "
                                                            "rebuilt after a worker dies; 0 stops the run at the first "
                                                            "death"})
-    # V-RACER / ReF-ER (algorithm.md)
-    batch_size: int = field(default=256, metadata={"help": "B, minibatch of distinct replayed steps"})
-    frames_per_gradient_step: float = field(default=2.0, metadata={"help": "F, observed transitions per step "
-                                                                              "(letter: 1, see --paper)"})
-    memory_size: int = field(default=2**16, metadata={"help": "N, replay memory capacity in steps (letter: 2^18)"})
-    warmup_frames: int = field(default=2**13, metadata={"help": "N_min, memory size before the first step "
-                                                                 "(letter: 2^15)"})
-    lr: float = field(default=5e-4, metadata={"help": "Adam learning rate, annealed as lr / (1 + A k) "
-                                                      "(letter: 1e-4)"})
-    gamma: float = field(default=0.995, metadata={"help": "discount"})
-    c_max: float = field(default=4.0, metadata={"help": "C of c_max(k) = 1 + C / (1 + A k)"})
-    far_tolerance: float = field(default=0.1, metadata={"help": "D, target far-policy fraction"})
-    anneal: float = field(default=5e-7, metadata={"help": "A, annealing of c_max and lr"})
-    kl_direction: str = field(default="behavior_current", metadata={"help": "behavior_current (paper) or "
-                                                                           "current_behavior (smarties)"})
-    hidden: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer widths"})
-    activation: str = field(default="softsign", metadata={"help": "softsign (paper era) or tanh"})
-    init_std: float = field(default=math.sqrt(0.2), metadata={"help": "initial policy std"})
     on_nonfinite: str = field(default="stop", metadata={
         "help": "a non-finite loss or gradient: stop the run (keeping the last good checkpoint), or skip that "
                 "minibatch's step and count it (single runs only)", "choices": ("stop", "skip")})
-    compile: bool = field(default=True, metadata={"help": "torch.compile the loss and memory kernels (faster steps)"})
     # evaluation, logging, checkpoints
     eval_every: int = field(default=2000, metadata={"help": "episodes between deterministic evaluations"})
     eval_episodes: int = field(default=500, metadata={"help": "episodes per periodic evaluation"})
@@ -94,11 +79,51 @@ class SwimmerConfig:
     def run_name(self) -> str:
         return self.name or f"{self.sensors}_seed{self.seed}"
 
+    @property
+    def algorithm(self) -> str:
+        """The learner's name (``vracer``, ``sac``, ``ppo``), as checkpoints and exported policies record it."""
+        return self.ALGORITHM
+
+    def record(self) -> dict:
+        """The config as ``config.json`` and checkpoints store it: every field, and the algorithm."""
+        return {"algorithm": self.algorithm, **asdict(self)}
+
+
+@dataclass
+class SwimmerConfig(RunConfig):
+    """A V-RACER + ReF-ER run: `RunConfig` plus every hyper-parameter of the learner (algorithm.md).
+
+    Defaults: the letter's task and network, with four V-RACER values tuned so that a velocity swimmer trains in
+    about half an hour on two CPU cores (lr, N, N_min and F; see docs/training.md).  `--paper` restores
+    the letter's values (`PAPER`) for all four.
+    """
+
+    ALGORITHM: ClassVar[str] = "vracer"
+
+    batch_size: int = field(default=256, metadata={"help": "B, minibatch of distinct replayed steps"})
+    frames_per_gradient_step: float = field(default=2.0, metadata={"help": "F, observed transitions per step "
+                                                                              "(letter: 1, see --paper)"})
+    memory_size: int = field(default=2**16, metadata={"help": "N, replay memory capacity in steps (letter: 2^18)"})
+    warmup_frames: int = field(default=2**13, metadata={"help": "N_min, memory size before the first step "
+                                                                 "(letter: 2^15)"})
+    lr: float = field(default=5e-4, metadata={"help": "Adam learning rate, annealed as lr / (1 + A k) "
+                                                      "(letter: 1e-4)"})
+    gamma: float = field(default=0.995, metadata={"help": "discount"})
+    c_max: float = field(default=4.0, metadata={"help": "C of c_max(k) = 1 + C / (1 + A k)"})
+    far_tolerance: float = field(default=0.1, metadata={"help": "D, target far-policy fraction"})
+    anneal: float = field(default=5e-7, metadata={"help": "A, annealing of c_max and lr"})
+    kl_direction: str = field(default="behavior_current", metadata={"help": "behavior_current (paper) or "
+                                                                           "current_behavior (smarties)"})
+    hidden: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer widths"})
+    activation: str = field(default="softsign", metadata={"help": "softsign (paper era) or tanh"})
+    init_std: float = field(default=math.sqrt(0.2), metadata={"help": "initial policy std"})
+    compile: bool = field(default=True, metadata={"help": "torch.compile the loss and memory kernels (faster steps)"})
+
     def net_kwargs(self) -> dict:
         return {"hidden": tuple(self.hidden), "activation": self.activation, "init_scale": self.init_std}
 
 
-def task_of(cfg: SwimmerConfig) -> NavigationConfig:
+def task_of(cfg: RunConfig) -> NavigationConfig:
     """The task a run trains on: its preset (`--task`) with its flow (`--flow`) if one is given."""
     return task_preset(cfg.task, flow=cfg.flow) if cfg.flow else task_preset(cfg.task)
 
@@ -108,16 +133,18 @@ PAPER = {"lr": 1e-4, "memory_size": 2**18, "frames_per_gradient_step": 1.0, "bat
          "warmup_frames": 2**15}
 
 
-def parse_args(defaults: SwimmerConfig, argv: list[str] | None = None, description: str | None = None) -> SwimmerConfig:
-    """A command line with one flag per `SwimmerConfig` field, defaulting to `defaults`.
+def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: str | None = None) -> RunConfig:
+    """A command line with one flag per field of `defaults`' config class, defaulting to `defaults`.
 
-    `--paper` switches the algorithm's hyper-parameters to the letter's values (`PAPER`); flags given explicitly
-    still win.
+    For V-RACER (`SwimmerConfig`) `--paper` switches the algorithm's hyper-parameters to the letter's values
+    (`PAPER`); flags given explicitly still win.
     """
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--paper", action="store_true",
-                   help="use the letter's V-RACER values: " + ", ".join(f"{k}={v:g}" for k, v in PAPER.items()))
-    for f in dataclasses.fields(SwimmerConfig):
+    vracer = isinstance(defaults, SwimmerConfig)
+    if vracer:
+        p.add_argument("--paper", action="store_true",
+                       help="use the letter's V-RACER values: " + ", ".join(f"{k}={v:g}" for k, v in PAPER.items()))
+    for f in dataclasses.fields(defaults):
         flag = "--" + f.name.replace("_", "-")
         value = getattr(defaults, f.name)
         if isinstance(value, bool):
@@ -128,9 +155,8 @@ def parse_args(defaults: SwimmerConfig, argv: list[str] | None = None, descripti
             p.add_argument(flag, type=type(value), default=value, help=f.metadata["help"],
                            choices=f.metadata.get("choices"))
     args = p.parse_args(argv)
-    if args.paper:
+    if vracer and args.paper:
         p.set_defaults(**PAPER)
         args = p.parse_args(argv)
     values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items() if k != "paper"}
     return dataclasses.replace(defaults, **values)
-

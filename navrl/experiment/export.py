@@ -1,7 +1,8 @@
 """A trained swimmer as a small stand-alone file: network weights, normaliser, sensor set and task numbers.
 
 `load_policy(path)` gives back a TensorDict policy for `CylinderNavigationEnv` without the training stack
-(no buffer, optimiser or collector); it reads exported policy files and full training checkpoints alike.
+(no buffer, optimiser or collector); it reads exported policy files and full training checkpoints alike, of any
+learner: the payload names its ``algorithm`` and `navrl.policies.build_policy` rebuilds the module.
 """
 
 from __future__ import annotations
@@ -12,17 +13,20 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name, task_numbers, task_preset
-from navrl.vracer.networks import ActorCriticNet, make_actor_critic
+from navrl.policies import build_policy
 
 from .checkpoint import load_checkpoint, save_checkpoint
 
 
-def policy_payload(net: ActorCriticNet, net_kwargs: dict, sensors: str, config: NavigationConfig,
-                   sensor_noise: float = 0.0) -> dict:
-    """The part of a checkpoint that defines the policy (also embedded in training checkpoints).  `sensor_noise`
-    records the σ its flow sensors were trained with (`SwimmerConfig.sensor_noise`), so that a noise sweep can tell
+def policy_payload(net: torch.nn.Module, net_kwargs: dict, sensors: str, config: NavigationConfig,
+                   sensor_noise: float = 0.0, algorithm: str = "vracer") -> dict:
+    """The part of a checkpoint that defines the policy (also embedded in training checkpoints): the algorithm
+    whose builder rebuilds it (`navrl.policies.POLICY_BUILDERS`), the network's weights and the keyword arguments
+    that rebuild it (`net` has ``obs_dim`` and ``action_dim``), the sensors and the task.  `sensor_noise`
+    records the σ its flow sensors were trained with (`RunConfig.sensor_noise`), so that a noise sweep can tell
     a noise-trained swimmer from an exact-trained one; the policy itself does not use it."""
     return {
+        "algorithm": algorithm,
         "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
         "net_kwargs": {"obs_dim": net.obs_dim, "action_dim": net.action_dim, **net_kwargs},
         "sensors": sensors,
@@ -32,11 +36,16 @@ def policy_payload(net: ActorCriticNet, net_kwargs: dict, sensors: str, config: 
     }
 
 
-def export_policy(path: str | Path, net: ActorCriticNet, net_kwargs: dict, sensors: str,
-                  config: NavigationConfig, extra: dict | None = None, sensor_noise: float = 0.0) -> Path:
-    """Write the small policy file (kilobytes) that `load_policy` and `recipes/evaluate.py` read."""
-    payload = policy_payload(net, net_kwargs, sensors, config, sensor_noise)
+def write_policy(path: str | Path, payload: dict, extra: dict | None = None) -> Path:
+    """Write a policy payload as the small file (kilobytes) that `load_policy` and `recipes/evaluate.py` read."""
     return save_checkpoint(path, {"policy": payload, **(extra or {})}, kind="policy")
+
+
+def export_policy(path: str | Path, net: torch.nn.Module, net_kwargs: dict, sensors: str,
+                  config: NavigationConfig, extra: dict | None = None, sensor_noise: float = 0.0,
+                  algorithm: str = "vracer") -> Path:
+    """`write_policy` of `policy_payload` (a V-RACER network unless `algorithm` says otherwise)."""
+    return write_policy(path, policy_payload(net, net_kwargs, sensors, config, sensor_noise, algorithm), extra)
 
 
 def task_config(payload: dict) -> NavigationConfig:
@@ -48,17 +57,15 @@ def task_config(payload: dict) -> NavigationConfig:
 def load_policy(path: str | Path, device: torch.device | str = "cpu") -> tuple[TensorDictModuleBase, dict]:
     """(policy module, policy payload) from an exported policy or a training checkpoint.
 
-    The module reads "observation" and writes "loc", "scale", "state_value" and "action"; evaluate it under
-    `set_exploration_type(ExplorationType.DETERMINISTIC)` for the mean heading (as `navrl.experiment.evaluation` does).
+    The module reads "observation" and writes "action" (V-RACER's also "loc", "scale", "state_value"; SAC's and
+    PPO's "loc", "scale"); evaluate it under `set_exploration_type(ExplorationType.DETERMINISTIC)` for the mean
+    heading (as `navrl.experiment.evaluation` does).  ``payload["algorithm"]`` says which learner trained it.
     """
     ckpt = load_checkpoint(path, kind=("policy", "training"))
     payload = ckpt["policy"]
-    kwargs = dict(payload["net_kwargs"])
-    obs_dim, action_dim = kwargs.pop("obs_dim"), kwargs.pop("action_dim")
-    ac = make_actor_critic(obs_dim, action_dim, **kwargs)
-    ac.net.load_state_dict(payload["net"])
-    ac.policy.to(device).eval()
-    return ac.policy, payload
+    policy = build_policy(payload)
+    policy.to(device).eval()
+    return policy, payload
 
 
 def env_for(payload: dict, num_swimmers: int, device: torch.device | str = "cpu", task: str | None = None,

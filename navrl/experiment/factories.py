@@ -21,10 +21,11 @@ from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import ActorCritic, ObservationNormalizer, make_actor_critic
 from navrl.vracer.replay import ReFERReplayBuffer
 
-from .config import SwimmerConfig, task_of
+from .config import RunConfig, SwimmerConfig, task_of
+from .learner import VRACERLearner
 
 __all__ = ["check_backend", "finished_episodes", "make_buffer", "make_collector", "make_env", "make_learner",
-           "make_network", "observation_dim"]
+           "make_network", "make_vracer_learner", "observation_dim"]
 
 
 def observation_dim(sensors: str) -> int:
@@ -65,6 +66,12 @@ def make_learner(cfg: SwimmerConfig, task: NavigationConfig) -> tuple[ActorCriti
     return ac, trainer
 
 
+def make_vracer_learner(cfg: SwimmerConfig, task: NavigationConfig) -> VRACERLearner:
+    """`make_learner` as the run layer's `navrl.experiment.learner.Learner`."""
+    ac, trainer = make_learner(cfg, task)
+    return VRACERLearner(ac, trainer, cfg.net_kwargs(), cfg.sensors, task, cfg.sensor_noise)
+
+
 def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu",
              task: str | NavigationConfig = "letter", sensor_noise: float = 0.0) -> TransformedEnv:
     """The training env: a swimmer batch of the task (a preset's name or its numbers) plus TorchRL's RewardSum for
@@ -76,7 +83,7 @@ def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu",
     return TransformedEnv(env, RewardSum())
 
 
-def check_backend(cfg: SwimmerConfig) -> None:
+def check_backend(cfg: RunConfig) -> None:
     """Reject a backend this install or config cannot run, before a run directory is written."""
     if cfg.backend not in ("local", "ray"):
         raise ValueError(f"unknown backend {cfg.backend!r}: choose local or ray")
@@ -88,7 +95,7 @@ def check_backend(cfg: SwimmerConfig) -> None:
             raise ValueError("--backend ray runs the collectors as Ray workers: it needs --workers >= 1")
 
 
-def make_collector(cfg: SwimmerConfig, policy, seed: int):
+def make_collector(cfg: RunConfig, policy, seed: int):
     """In-process `Collector` for workers = 0; else the local multi-process collector with atomic weight sync,
     restarted when a worker dies (`navrl.backends.local_collectors.LocalCollectorGroup`); with `backend="ray"`,
     TorchRL's Ray collector workers (`navrl.backends.ray_collectors.RayCollectorGroup`).  Both restart up to

@@ -2,8 +2,9 @@
 
 A run owns its directory (``<out_dir>/<name>``: ``config.json``, ``checkpoint.pt``, ``policy.pt``,
 ``summary.json``, figures), its TensorBoard writer, the record of every finished training episode, and the
-schedule of its periodic evaluations and checkpoints.  What trains it (one learner or a stacked one) hands it the
-network, the learner's state and the RNG state to save, and the numbers for its summary.
+schedule of its periodic evaluations and checkpoints.  It knows no algorithm: what trains it (any
+`navrl.experiment.learner.Learner`, or one run of a stack) hands it the policy payload (the exported policy,
+which names its algorithm), the learner's state and the RNG state to save, and the numbers for its summary.
 
 Faults a run expects end in :class:`RunStopped`, whose message names the last good checkpoint and how to go on:
 a second process on a directory in use (:class:`RunDirectoryInUse`: an OS lock on ``<run>/.lock``, released by
@@ -19,25 +20,23 @@ import json
 import os
 import time
 from collections.abc import Mapping
-from dataclasses import asdict
 from pathlib import Path
 
 from tensordict import TensorDictBase
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_record
 from navrl.backends.local_collectors import CLOSE_IN_WORKERS
-from navrl.vracer.replay import without_episodes_in_flight
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .config import EVAL_SEED, SwimmerConfig
+from .config import EVAL_SEED, RunConfig
 from .evaluation import evaluate
-from .export import export_policy, policy_payload
+from .export import write_policy
 from .factories import finished_episodes
 from .figures import plot_evaluation, plot_heading_field, plot_training_curve
 from .monitor import EpisodeRecord, ResumableTensorboardLogger
 
-__all__ = ["RESUME_SEED_STRIDE", "CheckpointWriteError", "Run", "RunDirectoryInUse", "RunStopped", "check_resumed_task",
-           "summary_text"]
+__all__ = ["RESUME_SEED_STRIDE", "CheckpointWriteError", "ResumeMismatch", "Run", "RunDirectoryInUse", "RunStopped",
+           "check_resumed_task", "summary_text"]
 
 #: a resumed run's collectors are seeded ``seed + RESUME_SEED_STRIDE * resumes``: it does not replay old episodes
 RESUME_SEED_STRIDE = 7919
@@ -52,6 +51,10 @@ class RunDirectoryInUse(RunStopped):
     """Another live process trains in this run directory."""
 
 
+class ResumeMismatch(RunStopped, ValueError):
+    """A checkpoint from another learner or task than the run that would resume it."""
+
+
 class CheckpointWriteError(RunStopped):
     """A checkpoint could not be written; the previous one is intact."""
 
@@ -64,7 +67,7 @@ class Run:
     ``after_batch(...)`` → ``finish(...)``.
     """
 
-    def __init__(self, cfg: SwimmerConfig, task: NavigationConfig):
+    def __init__(self, cfg: RunConfig, task: NavigationConfig):
         self.cfg, self.task = cfg, task
         self.dir = Path(cfg.out_dir) / cfg.run_name
         self.ckpt_path = self.dir / "checkpoint.pt"
@@ -81,6 +84,8 @@ class Run:
         self._logged_until = 0
         self.saved_episodes: int | None = None  # episodes of the last checkpoint written (None: none yet)
         self.t0 = time.perf_counter()
+        self.wall_before = 0.0  # wall seconds of the sessions before this one (restored on resume)
+        self.stop_reason: str | None = None  # why the run stopped before its episode budget, if it did
 
     # -- one writer per directory ---------------------------------------------------------------------------
     def _lock(self) -> None:
@@ -117,17 +122,19 @@ class Run:
 
     # -- start ----------------------------------------------------------------------------------------------
     def resume_state(self) -> dict | None:
-        """The checkpoint to continue from (``cfg.resume`` and one exists; its task checked), with the episode
-        record restored, the memory's episodes in flight dropped and the resume counted; None for a fresh run.
-        The caller restores its learner from it."""
+        """The checkpoint to continue from (``cfg.resume`` and one exists; its task and algorithm checked), with the
+        episode record restored and the resume counted; None for a fresh run.  The caller restores its learner
+        from it (`Learner.load`)."""
         if not (self.cfg.resume and self.ckpt_path.exists()):
             return None
         state = load_checkpoint(self.ckpt_path, kind="training")
         check_resumed_task(state, self.cfg, self.ckpt_path)
-        # the envs restart their episodes in flight: the memory drops their staged steps
-        state["trainer"]["buffer"] = without_episodes_in_flight(state["trainer"]["buffer"])
         self.record.load_state_dict(state["record"])
         self.resumes = int(state["resumes"]) + 1
+        self.wall_before = float(state.get("wall_seconds", 0.0))
+        reason = state.get("stop_reason")
+        if reason and reason.startswith("success") and self.cfg.stop_at_success:
+            self.stop_reason = reason  # a run stopped at its success stays stopped while the flag stands
         self.saved_episodes = self.record.count
         return state
 
@@ -153,7 +160,7 @@ class Run:
         self.logger = ResumableTensorboardLogger(cfg.run_name, log_dir=cfg.out_dir + "/tensorboard",
                                                  purge_step=start + 1 if self.resumes else None)
         if not self.resumes:
-            (self.dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+            (self.dir / "config.json").write_text(json.dumps(cfg.record(), indent=2))
         self.eval_env = CylinderNavigationEnv(cfg.eval_episodes, sensors=cfg.sensors, device=cfg.device,
                                               config=self.task)
         self.next_eval = (start // cfg.eval_every + 1) * cfg.eval_every
@@ -162,9 +169,22 @@ class Run:
 
     # -- per batch ------------------------------------------------------------------------------------------
     @property
+    def wall_seconds(self) -> float:
+        """Wall seconds the run has trained, over all its sessions (this one from ``t0``)."""
+        return self.wall_before + time.perf_counter() - self.t0
+
+    @property
     def done(self) -> bool:
-        """The run reached its episode budget."""
-        return self.record.count >= self.cfg.episodes
+        """The run reached its episode budget, its wall-clock budget (``--max-minutes``) or the success it was to
+        stop at (``--stop-at-success``, judged at each periodic evaluation)."""
+        if self.stop_reason is None and self.cfg.max_minutes and self.wall_seconds >= 60.0 * self.cfg.max_minutes:
+            self.stop_reason = f"wall clock: {self.cfg.max_minutes:g} min"
+        return self.record.count >= self.cfg.episodes or self.stop_reason is not None
+
+    @property
+    def stopped_by(self) -> str:
+        """What ended the run: ``"episodes"``, or the wall clock or the success reached."""
+        return self.stop_reason or "episodes"
 
     def record_batch(self, data: TensorDictBase) -> int:
         """Record the episodes that ended in a collected batch; returns how many."""
@@ -194,6 +214,10 @@ class Run:
         res = evaluate(self.eval_env, policy, cfg.eval_episodes, seed=EVAL_SEED)
         tt = res.trip_time_stats()
         self.logger.log_scalar("eval/success_rate", res.success_rate, step=step)
+        self.logger.log_scalar("eval/wall_seconds", self.wall_seconds, step=step)  # success against wall clock
+        if cfg.stop_at_success and res.success_rate >= cfg.stop_at_success and self.stop_reason is None:
+            self.stop_reason = (f"success: {res.success_rate:.1%} at the evaluation of episode {step:,} "
+                                f"(--stop-at-success {cfg.stop_at_success:g})")
         self.logger.log_scalar("eval/trip_time_mean", tt["mean"] if res.success.any() else 0.0, step=step)
         for k, v in res.failure_breakdown().items():
             self.logger.log_scalar(f"eval/outcome_{k}", v, step=step)
@@ -202,19 +226,19 @@ class Run:
         return res.summary()
 
     # -- save and finish ------------------------------------------------------------------------------------
-    def save(self, net, learner_state: dict, rng: dict, **extra) -> None:
-        """Write the checkpoint: the policy (network + what rebuilds it), the learner's state, the episode
-        record, the RNG state, the resume count and the config."""
+    def save(self, payload: dict, learner_state: dict, rng: dict, **extra) -> None:
+        """Write the checkpoint: the policy payload (`Learner.policy_payload`: weights + what rebuilds them), the
+        learner's state, the episode record, the RNG state, the resume count and the config."""
         cfg = self.cfg
-        bad = [name for name, t in net.state_dict().items() if t.is_floating_point() and not bool(t.isfinite().all())]
+        bad = [name for name, t in payload["net"].items() if t.is_floating_point() and not bool(t.isfinite().all())]
         if bad:  # never overwrite the last good checkpoint with a diverged network
             steps = learner_state.get("steps_done", "?")
             raise self.stopped(f"non-finite weights ({', '.join(bad)}) after {steps} gradient steps, not saved")
         try:
             save_checkpoint(self.ckpt_path, {
-                "policy": policy_payload(net, cfg.net_kwargs(), cfg.sensors, self.task, cfg.sensor_noise),
-                "trainer": learner_state, "record": self.record.state_dict(), "rng": rng, "resumes": self.resumes,
-                "config": asdict(cfg),
+                "policy": payload, "learner": learner_state, "record": self.record.state_dict(), "rng": rng,
+                "resumes": self.resumes, "config": cfg.record(), "wall_seconds": self.wall_seconds,
+                "stop_reason": self.stop_reason,
                 **extra,
             }, kind="training")
         except OSError as err:
@@ -224,31 +248,35 @@ class Run:
                                        "free disk space or fix the permissions, then rerun with --resume") from err
         self.saved_episodes = self.record.count
 
-    def finish(self, save, net, policy, frames: int, gradient_steps: int, frames0: int, steps0: int,
+    def finish(self, save, payload: dict, policy, frames: int, gradient_steps: int, frames0: int, steps0: int,
                **extra) -> dict:
-        """What every run ends with: its last checkpoint (``save()``), ``policy.pt``, the deterministic evaluation
-        on the common evaluation episodes, ``training_curve.png``, ``trajectories.png``, the ``final/success_rate``
-        scalar and ``summary.json``; returns the summary (``extra``: entries added to it).  The session's wall
-        time runs from ``t0`` (set by ``open``, or by the caller when its loop starts) to this call."""
+        """What every run ends with: its last checkpoint (``save()``), ``policy.pt`` (``payload``), the
+        deterministic evaluation of ``policy`` on the common evaluation episodes, ``training_curve.png``,
+        ``trajectories.png``, the ``final/success_rate`` scalar and ``summary.json``; returns the summary
+        (``extra``: entries added to it).  The session's wall time runs from ``t0`` (set by ``open``, or by the
+        caller when its loop starts) to this call."""
         import matplotlib.pyplot as plt
 
         cfg, task = self.cfg, self.task
         wall = time.perf_counter() - self.t0
         save()
-        export_policy(self.dir / "policy.pt", net, cfg.net_kwargs(), cfg.sensors, task, sensor_noise=cfg.sensor_noise)
+        write_policy(self.dir / "policy.pt", payload)
         env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
         res = evaluate(env, policy, cfg.final_eval_episodes, seed=EVAL_SEED)
         returns = self.record.column("returns")
         for fig, name in ((plot_training_curve(returns, self.record.moving_average(returns),
-                                               title=f"{cfg.sensors} swimmer, seed {cfg.seed}"), "training_curve.png"),
+                                               title=f"{cfg.sensors} swimmer ({cfg.algorithm}), seed {cfg.seed}"),
+                           "training_curve.png"),
                           (plot_evaluation(res, env.flow, task), "trajectories.png")):
             fig.savefig(self.dir / name, dpi=110)
             plt.close(fig)
         self.logger.log_scalar("final/success_rate", res.success_rate, step=self.record.count)
         summary = {
-            "run": cfg.run_name, "sensors": cfg.sensors, "task": task_record(task), "seed": cfg.seed,
+            "run": cfg.run_name, "algorithm": cfg.algorithm, "sensors": cfg.sensors, "task": task_record(task),
+            "seed": cfg.seed,
             "episodes": self.record.count, "frames": frames, "gradient_steps": gradient_steps,
-            "wall_seconds_this_session": wall, "frames_per_second": (frames - frames0) / wall,
+            "wall_seconds_this_session": wall, "wall_seconds": self.wall_before + wall, "stopped_by": self.stopped_by,
+            "frames_per_second": (frames - frames0) / wall,
             "gradient_steps_per_second": (gradient_steps - steps0) / wall, "resumes": self.resumes,
             "backend": cfg.backend, **extra, "evaluation": res.summary(),
         }
@@ -257,11 +285,16 @@ class Run:
         return summary
 
 
-def check_resumed_task(state: dict, cfg: SwimmerConfig, path: Path) -> None:
-    """A run resumes on the task it started on (checkpoints from before task presets were on the letter's)."""
+def check_resumed_task(state: dict, cfg: RunConfig, path: Path) -> None:
+    """A run resumes with the learner and on the task it started with (checkpoints from before task presets were
+    on the letter's, from before other learners V-RACER's)."""
+    algorithm = state.get("config", {}).get("algorithm", "vracer")
+    if algorithm != cfg.algorithm:
+        raise ResumeMismatch(f"{path} was trained by {algorithm}, not {cfg.algorithm}: resume it with the {algorithm} "
+                         f"recipe (or start a new run with --name)")
     was = state.get("config", {}).get("task", "letter")
     if was != cfg.task:
-        raise ValueError(f"{path} was trained on the {was!r} task; resume it with --task {was} (or start a new run "
+        raise ResumeMismatch(f"{path} was trained on the {was!r} task; resume it with --task {was} (or start a new run "
                          f"with --name for the {cfg.task!r} task)")
 
 
@@ -277,4 +310,6 @@ def summary_text(summary: dict, run_dir: Path) -> str:
             f"({summary['frames_per_second']:.0f} transitions/s, {summary['gradient_steps_per_second']:.0f} steps/s)\n"
             f"deterministic evaluation, {ev['episodes']} episodes: success {ev['success_rate']:.1%} ({trip}); "
             f"{outcomes}\n"
-            f"wrote {run_dir}/ (checkpoint.pt, policy.pt, summary.json, training_curve.png, trajectories.png)")
+            + (f"stopped before its episode budget by {summary['stopped_by']}\n"
+               if summary.get("stopped_by", "episodes") != "episodes" else "")
+            + f"wrote {run_dir}/ (checkpoint.pt, policy.pt, summary.json, training_curve.png, trajectories.png)")

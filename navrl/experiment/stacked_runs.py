@@ -31,13 +31,15 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from navrl.experiment.config import SwimmerConfig, task_of
+from navrl.experiment.export import policy_payload
 from navrl.experiment.factories import make_buffer, make_collector, make_network, observation_dim
+from navrl.experiment.learner import VRACERLearner, learner_state
 from navrl.experiment.run import Run, RunStopped
 from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
 from navrl.vracer.learner import NonFiniteError, observe_batch, step_diagnostics
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import actor_critic_modules
-from navrl.vracer.replay import ReFERReplayBuffer
+from navrl.vracer.replay import ReFERReplayBuffer, without_episodes_in_flight
 from navrl.vracer.stacked_learner import StackedVRACER
 
 __all__ = ["PER_RUN_FIELDS", "MultiRunTrainer", "RunRNG", "check_stackable", "configs_for_seeds", "train_many"]
@@ -315,15 +317,21 @@ class MultiRunTrainer:
         return {"buffer": r.buffer.state_dict(), "optimizer": self.learner.optimizer.run_state_dict(r.index),
                 "frames": r.frames, "steps_done": r.steps_done, "base_lr": [float(r.cfg.lr)], "skipped_steps": 0}
 
+    def _payload(self, r: _Stacked) -> dict:
+        """Run `r`'s policy payload: its slice of the stack as a single run's V-RACER network."""
+        return policy_payload(self.stack.net(r.index, **r.cfg.net_kwargs()), r.cfg.net_kwargs(), r.cfg.sensors,
+                              r.run.task, r.cfg.sensor_noise, algorithm=VRACERLearner.algorithm)
+
     def _save(self, r: _Stacked) -> None:
-        r.run.save(self.stack.net(r.index, **r.cfg.net_kwargs()), self._learner_state(r),
+        r.run.save(self._payload(r), self._learner_state(r),
                    {"torch": r.rng.state.clone(), "python": random.getstate()}, stacked=True)
 
     def _load(self, r: _Stacked, state: dict) -> None:
         """Load a run's checkpoint (written by `train` or by `train_many`) into its slice of the stack."""
         self.stack.load_run_state_dict(r.index, state["policy"]["net"])
-        trainer = state["trainer"]
-        r.buffer.load_state_dict(trainer["buffer"])
+        trainer = learner_state(state)
+        # the envs restart their episodes in flight: the memory drops their staged steps
+        r.buffer.load_state_dict(without_episodes_in_flight(trainer["buffer"]))
         self.learner.optimizer.load_run_state_dict(r.index, trainer["optimizer"])
         r.frames, r.steps_done = int(trainer["frames"]), int(trainer["steps_done"])
         r.rng.state = state["rng"]["torch"].clone()
@@ -334,7 +342,7 @@ class MultiRunTrainer:
         if r.collector is not None:
             r.collector.shutdown()
             r.collector = None
-        r.summary = r.run.finish(partial(self._save, r), self.stack.net(r.index, **r.cfg.net_kwargs()), r.policy,
+        r.summary = r.run.finish(partial(self._save, r), self._payload(r), r.policy,
                                  r.frames, r.steps_done, r.frames0, r.steps0, stacked_runs=self.stack.runs,
                                  stacked_phase_seconds=dict(self.timing))
 

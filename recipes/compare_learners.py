@@ -1,0 +1,194 @@
+"""V-RACER, SAC and PPO side by side on the same swimmers: equal wall-clock budgets on one core each.
+
+    python recipes/compare_learners.py run --minutes 30                   # 3 learners x 2 swimmers x 3 seeds
+    python recipes/compare_learners.py run --minutes 30 --swimmers vorticity --seeds 0 1 2   # more, later
+    python recipes/compare_learners.py table                              # results/learners/: CSV, JSON, figures
+    python recipes/compare_learners.py run --minutes 1 --seeds 0 -- --final-eval-episodes 64   # a rehearsal
+
+`run` trains every (learner, swimmer, seed) on the published task with the learner's own recipe
+(`recipes/train_velocity.py`, `recipes/sac/train_sac.py`, `recipes/ppo/train_ppo.py`), each collecting in its own
+process (`--workers 0 --threads 1`: one core) and stopping at the letter's 20,000 episodes or after `--minutes` of
+wall clock, whichever comes first (`--max-minutes`); `--processes` runs (default 2, one per core of our machines)
+train at once.  Run it on an otherwise idle machine: its figures are timings.  A killed `run` resumes where it
+stopped when rerun (each run from its checkpoint, the wall clock counted over its sessions; finished runs are
+skipped).  `table` reads the runs back: the final deterministic success on the common 2,500 evaluation episodes,
+the episodes each reached, gradient steps per second, and the periodic evaluations (500 episodes) against wall
+clock and against episodes; it commits the policies and summaries, never the checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from navrl.experiment.export import export_run_outputs, tensorboard_scalars
+from navrl.experiment.study import mean_std
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: each learner's own training recipe
+RECIPES = {"vracer": ROOT / "recipes/train_velocity.py", "sac": ROOT / "recipes/sac/train_sac.py",
+           "ppo": ROOT / "recipes/ppo/train_ppo.py"}
+SWIMMERS = ("velocity", "flow_blind")
+
+
+def run_name(learner: str, swimmer: str, seed: int) -> str:
+    return f"{learner}_{swimmer}_seed{seed}"
+
+
+def command(learner: str, swimmer: str, seed: int, minutes: float, runs: Path, task: str,
+            extra: list[str] = ()) -> list[str]:
+    name = run_name(learner, swimmer, seed)
+    cmd = [sys.executable, str(RECIPES[learner]), "--task", task, "--sensors", swimmer, "--seed", str(seed),
+           "--episodes", "20000", "--max-minutes", f"{minutes:g}", "--workers", "0", "--threads", "1",
+           "--out-dir", str(runs), "--name", name, "--no-progress"]
+    return cmd + list(extra) + (["--resume"] if (runs / name / "checkpoint.pt").exists() else [])
+
+
+def train_all(args: argparse.Namespace) -> int:
+    jobs = [(lr, s, k) for s in args.swimmers for k in args.seeds for lr in args.learners
+            if not (args.runs / run_name(lr, s, k) / "summary.json").exists()]
+    args.runs.mkdir(parents=True, exist_ok=True)
+    total = len(args.learners) * len(args.swimmers) * len(args.seeds)
+    print(f"{total - len(jobs)} of {total} runs finished before; {len(jobs)} to train, {args.processes} at a time, "
+          f"each at most {args.minutes:g} min (about {len(jobs) * args.minutes / args.processes / 60:.1f} h)",
+          flush=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def one(job) -> tuple[str, int]:
+        learner, swimmer, seed = job
+        name = run_name(*job)
+        log = args.runs / f"{name}.log"
+        t0 = time.time()
+        with open(log, "a") as fh:
+            cmd = command(learner, swimmer, seed, args.minutes, args.runs, args.task,
+                          [x for x in args.recipe_args if x != "--"])
+            rc = subprocess.run(cmd, env=env,
+                                stdout=fh, stderr=subprocess.STDOUT).returncode
+        print(f"{name}: {'done' if rc == 0 else f'failed (exit {rc}, see {log})'} in {(time.time() - t0) / 60:.1f} min",
+              flush=True)
+        return name, rc
+
+    with ThreadPoolExecutor(args.processes) as pool:
+        results = list(pool.map(one, jobs))
+    return int(any(rc for _, rc in results))
+
+
+def table(args: argparse.Namespace) -> int:
+    names = sorted(p.parent.name for p in args.runs.glob("*/summary.json"))
+    if not names:
+        print(f"error: no finished runs under {args.runs}", file=sys.stderr)
+        return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+    export_run_outputs(args.runs, names, args.out)
+    rows, curves = [], []
+    for name in names:
+        s = json.loads((args.runs / name / "summary.json").read_text())
+        learner, swimmer = name.split("_", 1)[0], s["sensors"]
+        rows.append({"run": name, "learner": learner, "swimmer": swimmer, "seed": s["seed"],
+                     "success_rate": s["evaluation"]["success_rate"], "episodes": s["episodes"],
+                     "frames": s["frames"], "gradient_steps": s["gradient_steps"],
+                     "gradient_steps_per_second": s["gradient_steps_per_second"],
+                     "wall_minutes": s.get("wall_seconds", s["wall_seconds_this_session"]) / 60,
+                     "stopped_by": s.get("stopped_by", "episodes"), "reached_20000": s["episodes"] >= 20000})
+        tb = args.runs / "tensorboard" / name
+        success = dict(tensorboard_scalars(tb, "eval/success_rate"))
+        wall = dict(tensorboard_scalars(tb, "eval/wall_seconds"))
+        curves += [{"run": name, "learner": learner, "swimmer": swimmer, "training_episode": ep,
+                    "wall_seconds": wall.get(ep, float("nan")), "eval_success_rate": v} for ep, v in success.items()]
+    with open(args.out / "runs.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with open(args.out / "learning_curves.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(curves[0]) if curves else ["run"])
+        w.writeheader()
+        w.writerows(curves)
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["learner"], r["swimmer"]), []).append(r)
+    summary = []
+    print("| learner | swimmer | seeds | success (2,500 episodes) | episodes reached | wall min | gradient steps/s |")
+    print("|---|---|---|---|---|---|---|")
+    for (learner, swimmer), rs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        sr = mean_std([100 * r["success_rate"] for r in rs])
+        ep = mean_std([r["episodes"] for r in rs])
+        summary.append({"learner": learner, "swimmer": swimmer, "seeds": len(rs), "success_mean": sr[0],
+                        "success_std": sr[1], "episodes_mean": ep[0], "wall_minutes_mean":
+                        sum(r["wall_minutes"] for r in rs) / len(rs), "gradient_steps_per_second_mean":
+                        sum(r["gradient_steps_per_second"] for r in rs) / len(rs),
+                        "reached_20000": sum(r["reached_20000"] for r in rs)})
+        g = summary[-1]
+        spread = f" ± {sr[1]:.1f}" if sr[1] is not None else ""
+        print(f"| {learner} | {swimmer} | {len(rs)} | {sr[0]:.1f}{spread} % | {ep[0]:,.0f} "
+              f"({g['reached_20000']} of {len(rs)} at 20,000) | {g['wall_minutes_mean']:.1f} | "
+              f"{g['gradient_steps_per_second_mean']:.0f} |")
+    (args.out / "summary.json").write_text(json.dumps({"groups": summary, "runs": rows}, indent=2))
+    fig_curves(curves, args.out / "success_vs_wall_and_episodes.png")
+    print(f"wrote {args.out}/ (runs.csv, learning_curves.csv, summary.json, success_vs_wall_and_episodes.png, "
+          "policies/, run_summaries/)")
+    return 0
+
+
+def fig_curves(curves: list[dict], path: Path) -> None:
+    """Periodic deterministic success against wall clock (left) and against episodes (right): one colour per
+    learner, one line style per swimmer, one line per seed."""
+    from envs.navigation.render import pyplot
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    colours = dict(zip(RECIPES, plt.get_cmap("tab10").colors, strict=False))
+    styles = dict(zip(("velocity", "flow_blind", "vorticity"), ("-", "--", ":"), strict=False))
+    labelled = set()
+    for run in dict.fromkeys(c["run"] for c in curves):
+        cs = [c for c in curves if c["run"] == run]
+        learner, swimmer = cs[0]["learner"], cs[0]["swimmer"]
+        label = None if (learner, swimmer) in labelled else f"{learner}, {swimmer}"
+        labelled.add((learner, swimmer))
+        kw = {"color": colours.get(learner), "ls": styles.get(swimmer, "-"), "lw": 1.2, "alpha": 0.8}
+        success = [100 * c["eval_success_rate"] for c in cs]
+        axes[0].plot([c["wall_seconds"] / 60 for c in cs], success, label=label, **kw)
+        axes[1].plot([c["training_episode"] for c in cs], success, **kw)
+    axes[0].set(xlabel="wall clock (min, one core)", ylabel="deterministic success (%), 500 episodes")
+    axes[1].set(xlabel="training episodes")
+    axes[0].legend(fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="train every (learner, swimmer, seed)")
+    run.add_argument("--minutes", type=float, default=30.0, help="wall-clock budget of each run, one core")
+    run.add_argument("--learners", nargs="+", choices=tuple(RECIPES), default=list(RECIPES))
+    run.add_argument("--swimmers", nargs="+", default=list(SWIMMERS))
+    run.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    run.add_argument("--task", default="published")
+    run.add_argument("--processes", type=int, default=2, help="runs at once (one core each)")
+    run.add_argument("--runs", type=Path, default=ROOT / "runs" / "learners", help="run directories (git-ignored)")
+    run.add_argument("recipe_args", nargs=argparse.REMAINDER, help="after --: more arguments for every recipe")
+    tab = sub.add_parser("table", help="tabulate and plot the finished runs")
+    tab.add_argument("--runs", type=Path, default=ROOT / "runs" / "learners")
+    tab.add_argument("--out", type=Path, default=ROOT / "results" / "learners")
+    args = p.parse_args(argv)
+    if args.command == "run":
+        if args.minutes <= 0 or args.processes < 1:
+            p.error("--minutes must be positive and --processes at least 1")
+        return train_all(args)
+    return table(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
