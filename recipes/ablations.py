@@ -1,4 +1,4 @@
-"""Run the study's ablations and tabulate them against the baseline study (`navrl.experiment.ablations`).
+"""Run the study's ablations and tabulate them against the baseline study (`navrl.studies.ablations`).
 
     python recipes/ablations.py list                                  # the ablations and what each changes
     OMP_NUM_THREADS=1 python recipes/ablations.py run flow_blind_paper   # 5 seeds -> results/ablations/<name>/
@@ -20,8 +20,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from navrl.experiment.ablations import ABLATIONS, compare, evaluate_ablation, evaluation_curves
-from navrl.experiment.figures import fig_ablation_curves
+from navrl.studies.ablations import ABLATIONS, compare, evaluate_ablation, evaluation_curves
+from navrl.studies.figures import fig_ablation_curves
 
 ROOT = Path(__file__).resolve().parents[1]
 #: where a flow ablation's wake is generated (git-ignored; regenerated on demand)

@@ -29,7 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from navrl.experiment.export import export_run_outputs, tensorboard_scalars
-from navrl.experiment.study import mean_std
+from navrl.studies.study import mean_std
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -25,12 +25,12 @@ import torch
 
 from envs.navigation import TASKS, task_record
 from navrl.experiment.checkpoint import CheckpointError
-from navrl.experiment.evaluation import evaluate
+from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, load_policy
-from navrl.experiment.figures import fig_rl_vs_optimal
 from navrl.planning import oracle_policy, sample_episodes
 from navrl.planning.evaluate import solve_targets, t_opt
 from navrl.planning.wake import default_spacing
+from navrl.studies.figures import fig_rl_vs_optimal
 
 COMPARE_SEED = 5_150_000
 
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
 
     per_target = math.ceil(args.episodes / args.targets)
     n = per_target * args.targets
-    env = env_for(payload, min(n, 2500), device=args.device, task=args.task, flow=args.flow)
+    env = env_for(payload, evaluation_swimmers(n), device=args.device, task=args.task, flow=args.flow)
     task = env.config
     flow = env.flow
     eps = sample_episodes(args.targets, per_target, flow.shedding_period, args.seed, config=task)

@@ -24,12 +24,12 @@ import torch
 
 from envs.navigation import CylinderNavigationEnv, task_preset, task_record
 from navrl.experiment.config import EVAL_SEED
-from navrl.experiment.evaluation import evaluate
+from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.export import load_policy
-from navrl.experiment.figures import fig_trajectories
 from navrl.experiment.policies import naive_policy
-from navrl.experiment.published_results import DOUBLE_GYRE_PUBLISHED, DOUBLE_GYRE_TRANSFER
-from navrl.experiment.study import mean_std
+from navrl.studies.figures import fig_trajectories
+from navrl.studies.published_results import DOUBLE_GYRE_PUBLISHED, DOUBLE_GYRE_TRANSFER
+from navrl.studies.study import mean_std
 
 
 def velocity_policies(study: Path) -> list[Path]:
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     groups = {"transfer": velocity_policies(args.cylinder), "retrained": velocity_policies(args.gyre)}
     if not groups["transfer"]:
         raise SystemExit(f"error: no velocity policies in {args.cylinder}/policies/")
-    env = CylinderNavigationEnv(min(args.episodes, 2500), sensors="velocity", config=task)
+    env = CylinderNavigationEnv(evaluation_swimmers(args.episodes), sensors="velocity", config=task)
     naive = evaluate(CylinderNavigationEnv(env.batch_size[0], sensors="flow_blind", config=task, flow=env.flow),
                      naive_policy(), args.episodes, seed=args.seed, keep_trajectories=30)
     rows = [{"group": "naive", "policy": "", "success_rate": naive.success_rate, **naive.failure_breakdown()}]

@@ -30,10 +30,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from navrl.experiment.config import EVAL_SEED
-from navrl.experiment.evaluation import EXIT_SIDES, evaluate
+from navrl.experiment.evaluation import EXIT_SIDES, evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, load_policy
-from navrl.experiment.figures import fig_episode_ends
-from navrl.experiment.published_results import SWIMMERS
+from navrl.studies.figures import fig_episode_ends
+from navrl.studies.published_results import SWIMMERS
 
 #: how far a re-evaluated success rate may differ from the recorded one. The same policy on the same episodes, but
 #: on another CPU the float kernels differ in the last bits, and a few episodes near a threshold (the time limit,
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     for path in tqdm(policies, desc="evaluating", unit="policy"):
         swimmer, seed = path.stem.rsplit("_seed", 1)[0], int(path.stem.rsplit("_seed", 1)[1])
         policy, payload = load_policy(path)
-        env = env_for(payload, min(episodes, 2500))
+        env = env_for(payload, evaluation_swimmers(episodes))
         res = evaluate(env, policy, episodes, seed=EVAL_SEED, keep_trajectories=0)
         want = recorded.get((swimmer, seed))
         if want is not None and abs(res.success_rate - want) > SUCCESS_AGREEMENT:

@@ -24,7 +24,7 @@ import torch
 
 from envs.navigation import TASKS, CylinderNavigationEnv, sensor_set_names, task_record
 from navrl.experiment.checkpoint import CheckpointError
-from navrl.experiment.evaluation import evaluate
+from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, load_policy
 from navrl.experiment.figures import plot_evaluation
 from navrl.experiment.policies import naive_policy
@@ -55,7 +55,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sensors", default="flow_blind", choices=sensor_set_names(),
                    help="sensor set for --policy naive (irrelevant to its heading)")
     p.add_argument("--episodes", type=int, default=2500, help="number of episodes (default %(default)s)")
-    p.add_argument("--batch", type=int, default=2500, help="swimmers simulated at once (default %(default)s)")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="evaluation seed (default %(default)s)")
     p.add_argument("--task", choices=tuple(TASKS), default=None,
                    help="task preset (default: the policy's own task; letter for --policy naive)")
@@ -69,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    batch = min(args.batch, args.episodes)
+    batch = evaluation_swimmers(args.episodes)  # the episodes depend only on --seed and --episodes
     if args.policy == "naive":
         policy, name = naive_policy(), "naive"
         env = CylinderNavigationEnv(batch, sensors=args.sensors, device=args.device, task=args.task or "letter",

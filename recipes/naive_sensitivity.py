@@ -4,7 +4,7 @@
     python recipes/naive_sensitivity.py --episodes 2500 --out /tmp/naive  # quicker
 
 Evaluation only (no training): the naive heading atan2(Δy, Δx) on the common evaluation episodes, once per task
-variant (`navrl.experiment.sensitivity`).  Writes `<out>/naive_sensitivity.json`, `.csv` and `.png` and prints the
+variant (`navrl.studies.sensitivity`).  Writes `<out>/naive_sensitivity.json`, `.csv` and `.png` and prints the
 table.
 """
 
@@ -20,9 +20,9 @@ from pathlib import Path
 import torch
 
 from navrl.experiment.config import EVAL_SEED
-from navrl.experiment.figures import fig_naive_sensitivity
-from navrl.experiment.published_results import LETTER, PUBLISHED
-from navrl.experiment.sensitivity import naive_sensitivity, sensitivity_variants
+from navrl.studies.figures import fig_naive_sensitivity
+from navrl.studies.published_results import LETTER, PUBLISHED
+from navrl.studies.sensitivity import naive_sensitivity, sensitivity_variants
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

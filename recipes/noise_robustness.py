@@ -7,7 +7,7 @@
 
 Arguments are a study folder (its `policies/*.pt`) or policy files.  At each σ (`--sigmas`, default 0, 0.02, 0.05,
 0.1, 0.2, 0.5) every policy faces the same common evaluation episodes with noise N(0, (σ s_c)²) on each flow
-channel c, s_c = U∞ for u and v and the RMS vorticity for ω (`navrl.experiment.noise`).  Writes
+channel c, s_c = U∞ for u and v and the RMS vorticity for ω (`navrl.studies.noise`).  Writes
 `<out>/noise_runs.csv` (one row per policy and σ), `noise_summary.csv` / `.json` (mean ± std over seeds) and
 `noise_robustness.png`, and prints the table.  A swimmer trained with noise (`--sensor-noise σ`) is kept apart
 from one trained on exact sensors of the same set: its own curve, labelled with its training σ.
@@ -25,8 +25,8 @@ from pathlib import Path
 import torch
 
 from navrl.experiment.config import EVAL_SEED
-from navrl.experiment.figures import fig_noise_robustness
-from navrl.experiment.noise import NOISE_LEVELS, noise_sweep, summarize_sweep
+from navrl.studies.figures import fig_noise_robustness
+from navrl.studies.noise import NOISE_LEVELS, noise_sweep, summarize_sweep
 
 
 def policy_files(sources: list[Path]) -> list[Path]:

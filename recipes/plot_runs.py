@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from navrl.experiment.figures import plot_learning_curves
+from navrl.studies.figures import plot_learning_curves
 
 
 def main(argv: list[str] | None = None) -> None:

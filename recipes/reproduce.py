@@ -6,7 +6,7 @@
     python recipes/reproduce.py --swimmers velocity --seeds 3 --episodes 5000 --out results/velocity_only
     python recipes/reproduce.py --resume                          # continue an interrupted study
     python recipes/reproduce.py --paper --out results/paper       # the letter's V-RACER values (lr, N, N_min, F)
-    python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.backends.ray_sweep)
+    python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.studies.ray_sweep)
 
 Training: the runs train in stacks with stacked parameters (`navrl.experiment.stacked_runs`, equal to separate
 `train(cfg)` runs up to floating-point noise), in `--processes` processes side by side (default: one per core, one
@@ -23,8 +23,8 @@ per run), `swimmers.csv` (mean +- std over seeds beside the letter's and the pub
 `navrl.experiment.export.export_run_outputs`), and `runs/` (the training runs: checkpoints, policies, TensorBoard
 logs; large, git-ignored).
 
-The script is the study's story; what each step is built from lives in `navrl.experiment.study` (runs, training,
-evaluation, tables), `navrl.experiment.figures` (the six figures) and `navrl.experiment.wake_analysis` (the wake's
+The script is the study's story; what each step is built from lives in `navrl.studies.study` (runs, training,
+evaluation, tables), `navrl.studies.figures` (the figures) and `navrl.studies.wake_analysis` (the wake's
 convection speed and the path drawn in its frame).
 """
 
@@ -43,7 +43,8 @@ from envs import FlowField
 from envs.navigation import TASKS, CylinderNavigationEnv, task_name
 from navrl.experiment.config import PAPER, SwimmerConfig, task_of
 from navrl.experiment.export import export_run_outputs
-from navrl.experiment.figures import (
+from navrl.experiment.monitor import ResumableTensorboardLogger
+from navrl.studies.figures import (
     fig_episode_ends,
     fig_evaluation_curves,
     fig_heading_fields,
@@ -52,9 +53,8 @@ from navrl.experiment.figures import (
     fig_trajectories,
     fig_wake_frame,
 )
-from navrl.experiment.monitor import ResumableTensorboardLogger
-from navrl.experiment.published_results import SWIMMERS
-from navrl.experiment.study import (
+from navrl.studies.published_results import SWIMMERS
+from navrl.studies.study import (
     evaluate_naive,
     evaluate_runs,
     evaluation_curves,
@@ -70,7 +70,7 @@ from navrl.experiment.study import (
     train_study,
     write_tables,
 )
-from navrl.experiment.wake_analysis import convection_speed, pick_wake_path
+from navrl.studies.wake_analysis import convection_speed, pick_wake_path
 
 #: --quick: a smoke-sized study (2 seeds, short training, smaller evaluations) that still writes every output
 QUICK = {"seeds": 2, "episodes": 1200, "eval_episodes": 1000, "naive_episodes": 5000,

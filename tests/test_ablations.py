@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from navrl.experiment.ablations import ABLATIONS, compare
+from navrl.studies.ablations import ABLATIONS, compare
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,9 +64,9 @@ def test_an_evaluation_only_ablation_reevaluates_the_baselines_policies(tmp_path
     import torch
 
     from envs.navigation import task_preset
-    from navrl.experiment.ablations import evaluate_ablation
     from navrl.experiment.export import export_policy
-    from navrl.experiment.study import evaluate_policy_file
+    from navrl.studies.ablations import evaluate_ablation
+    from navrl.studies.study import evaluate_policy_file
     from navrl.vracer.networks import make_actor_critic
 
     torch.manual_seed(0)
@@ -85,7 +85,7 @@ def test_an_evaluation_only_ablation_reevaluates_the_baselines_policies(tmp_path
 
 
 def test_peak_drop_measures_the_fall_from_the_best_evaluation():
-    from navrl.experiment.ablations import peak_drop
+    from navrl.studies.ablations import peak_drop
 
     assert peak_drop({"a": [(2000, 0.168), (4000, 0.078)], "b": [(2000, 0.1), (4000, 0.2)]}) == pytest.approx(4.5)
     assert peak_drop({}) is None
@@ -101,9 +101,9 @@ def test_a_flow_ablation_trains_and_evaluates_on_its_own_wake(tmp_path):
 
     from envs.flow.field import default_dataset_path
     from envs.navigation import task_preset
-    from navrl.experiment.ablations import evaluate_ablation
     from navrl.experiment.export import export_policy
-    from navrl.experiment.study import evaluate_policy_file
+    from navrl.studies.ablations import evaluate_ablation
+    from navrl.studies.study import evaluate_policy_file
     from navrl.vracer.networks import make_actor_critic
 
     a = ABLATIONS["flow_blind_tall_domain"]

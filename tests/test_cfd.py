@@ -179,7 +179,7 @@ def test_acceptance_ranges_follow_the_reynolds_number():
 
 def test_wake_family_paths_commands_and_the_shipped_wake_validates(tmp_path):
     from envs.flow.field import default_dataset_path
-    from navrl.experiment.reynolds import ensure_wake, generate_command, validate_wake, wake_path
+    from navrl.studies.reynolds import ensure_wake, generate_command, validate_wake, wake_path
 
     assert wake_path(400.0, tmp_path) == default_dataset_path()
     assert wake_path(200.0, tmp_path) == tmp_path / "re200_d32.h5"
@@ -201,7 +201,7 @@ def test_the_family_is_generated_in_its_own_domain_except_the_shipped_wake(tmp_p
     import sys
 
     from envs.flow.field import default_dataset_path
-    from navrl.experiment.reynolds import FAMILY_DOMAIN, family_domain, wake_path
+    from navrl.studies.reynolds import FAMILY_DOMAIN, family_domain, wake_path
 
     assert family_domain(200.0) == FAMILY_DOMAIN == (-16.0, 22.0, 16.0)
     assert family_domain(400.0) is None  # the shipped wake
@@ -230,7 +230,7 @@ def test_policies_are_grouped_by_the_wakes_they_were_trained_on(tmp_path):
     import h5py
 
     from envs.flow.field import default_dataset_path
-    from navrl.experiment.reynolds import trained_reynolds
+    from navrl.studies.reynolds import trained_reynolds
 
     re200 = tmp_path / "re200.h5"
     shutil.copy(default_dataset_path(), re200)
@@ -263,7 +263,7 @@ def test_wake_files_are_keyed_by_the_reynolds_number_they_record(tmp_path):
     import h5py
 
     from envs.flow.field import default_dataset_path
-    from navrl.experiment.reynolds import wakes_from_files
+    from navrl.studies.reynolds import wakes_from_files
 
     assert wakes_from_files(["cylinder_re400"]) == {400.0: default_dataset_path()}
     with pytest.raises(ValueError, match="no wake file"):

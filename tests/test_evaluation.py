@@ -117,3 +117,15 @@ def test_timeouts_are_located_by_their_loop():
     ends = res.ends()["timeout"]
     assert ends["fraction"] == pytest.approx(float(timed_out.float().mean()))
     torch.testing.assert_close(res.loop_centre[timed_out], res.end_position[timed_out], atol=1.0, rtol=0)
+
+
+def test_the_episodes_depend_only_on_the_seed_and_the_count():
+    """Whatever batch the env was built with, an evaluation of E episodes runs the same E episodes (in batches of
+    min(E, 2,500)): the common evaluation episodes are a seed and a count."""
+    policy = naive_policy()
+    ref = evaluate(CylinderNavigationEnv(48, sensors="flow_blind", task="published"), policy, 48, seed=11)
+    for built in (1, 7, 100):
+        res = evaluate(CylinderNavigationEnv(built, sensors="flow_blind", task="published"), policy, 48, seed=11)
+        assert torch.equal(res.start, ref.start) and torch.equal(res.target, ref.target)
+        assert torch.equal(res.start_time, ref.start_time) and torch.equal(res.success, ref.success)
+        assert torch.equal(res.failure, ref.failure)

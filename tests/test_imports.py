@@ -99,6 +99,37 @@ def test_the_import_graph_has_no_cycle():
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
+def _package(module: str) -> str:
+    """The subpackage a module belongs to (``navrl.experiment.run`` -> ``navrl.experiment``)."""
+    return ".".join(module.split(".")[:2])
+
+
+def test_no_cycle_between_packages():
+    """Packages import one another one way only: e.g. the run core (`navrl.experiment`) uses the collector backends
+    and the learners, the studies use the run core, and `envs.flow` knows nothing of the navigation task."""
+    modules = _modules()
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        here = _package(name)
+        targets = {_package(t) for t in _imports(name, path, modules)}
+        graph.setdefault(here, set()).update(t for t in targets if t != here and not here.startswith(t + "."))
+        for t in targets:
+            graph.setdefault(t, set())
+    assert {"navrl.experiment", "navrl.studies", "navrl.backends", "envs.flow", "envs.navigation"} <= set(graph)
+    cycle = _cycle(graph)
+    assert cycle is None, "package cycle: " + " -> ".join(cycle)
+    assert "envs.navigation" not in graph["envs.flow"], "a flow knows no navigation task"
+    assert "navrl.experiment" not in graph["navrl.backends"]
+
+
+def test_a_training_run_imports_neither_the_planner_nor_the_studies():
+    code = ("import sys, navrl.experiment.training, navrl.experiment.single_run, navrl.experiment.stacked_runs\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('navrl.planning', 'navrl.studies'))))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip() == "[]", done.stdout
+
+
 def test_the_cycle_check_finds_a_cycle():
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None

@@ -8,7 +8,7 @@ import torch
 from envs.navigation import CylinderNavigationEnv, task_preset
 from navrl.experiment.evaluation import evaluate
 from navrl.experiment.policies import naive_policy
-from navrl.experiment.sensitivity import Variant, naive_sensitivity, sensitivity_variants
+from navrl.studies.sensitivity import Variant, naive_sensitivity, sensitivity_variants
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -41,7 +41,7 @@ def test_looser_rules_keep_every_success():
 
 def test_rows_report_what_they_measured():
     variants = [Variant("radius", "D/12", task_preset("letter")), Variant("radius", "D/6", task_preset("published"))]
-    rows = naive_sensitivity(500, seed=5, batch=250, variants=variants, progress=False)
+    rows = naive_sensitivity(500, seed=5, variants=variants, progress=False)
     assert [r["label"] for r in rows] == ["D/12", "D/6"]
     for r in rows:
         assert r["episodes"] == 500 and r["successes"] == round(r["success_rate"] * 500)

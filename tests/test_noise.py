@@ -9,7 +9,7 @@ from envs.navigation import CylinderNavigationEnv
 from envs.navigation.flows import channel_scales
 from envs.navigation.sensors import FlowProbe, RelativePosition, scaled_noise
 from navrl.experiment.export import export_policy
-from navrl.experiment.noise import monotone, noise_sweep, summarize_sweep
+from navrl.studies.noise import monotone, noise_sweep, summarize_sweep
 from navrl.vracer.networks import make_actor_critic
 
 
@@ -56,7 +56,7 @@ def test_noise_sweep_same_episodes_every_level(tmp_path):
         env = CylinderNavigationEnv(1, sensors=sensors, task="published")
         paths.append(export_policy(tmp_path / f"{sensors}_seed3.pt", ac.net, {},
                                    sensors, env.config))
-    rows = noise_sweep(paths, (0.0, 0.5), episodes=64, batch=32, progress=False)
+    rows = noise_sweep(paths, (0.0, 0.5), episodes=64, progress=False)
     assert [(r["swimmer"], r["seed"], r["sigma"]) for r in rows] == [
         ("velocity", "3", 0.0), ("velocity", "3", 0.5), ("flow_blind", "3", 0.0), ("flow_blind", "3", 0.5)]
     assert rows[1]["noise_std"] == {"u": 0.5, "v": 0.5} and rows[2]["noise_free_sensors"]
@@ -70,11 +70,11 @@ def test_the_sweep_reads_its_cache_back(tmp_path):
     torch.manual_seed(0)
     env = CylinderNavigationEnv(1, sensors="velocity", task="published")
     path = export_policy(tmp_path / "velocity_seed0.pt", make_actor_critic(4, 1).net, {}, "velocity", env.config)
-    first = noise_sweep([path], (0.0, 0.1), episodes=32, batch=32, progress=False, cache=tmp_path / "cache")
+    first = noise_sweep([path], (0.0, 0.1), episodes=32, progress=False, cache=tmp_path / "cache")
     assert len(list((tmp_path / "cache").glob("*.json"))) == 2
     for f in (tmp_path / "cache").glob("*sigma0.1_*.json"):  # a cached row is read, not measured again
         f.write_text(f.read_text().replace('"success_rate": ', '"success_rate": 0.0, "was": '))
-    again = noise_sweep([path], (0.0, 0.1), episodes=32, batch=32, progress=False, cache=tmp_path / "cache")
+    again = noise_sweep([path], (0.0, 0.1), episodes=32, progress=False, cache=tmp_path / "cache")
     assert not first[0]["from_cache"] and again[0]["from_cache"]
     assert {**again[0], "from_cache": False} == first[0] and again[1]["success_rate"] == 0.0
 
@@ -98,7 +98,7 @@ def test_training_with_noise_builds_noisy_collection_envs():
 def test_a_noise_trained_swimmer_is_kept_apart_from_an_exact_trained_one(tmp_path):
     import json
 
-    from navrl.experiment.noise import trained_noise
+    from navrl.studies.noise import trained_noise
 
     torch.manual_seed(0)
     env = CylinderNavigationEnv(1, sensors="velocity", task="published")
@@ -106,13 +106,13 @@ def test_a_noise_trained_swimmer_is_kept_apart_from_an_exact_trained_one(tmp_pat
     exact = export_policy(tmp_path / "exact" / "velocity_seed0.pt", net, {}, "velocity", env.config)
     noisy = export_policy(tmp_path / "noisy" / "velocity_seed0.pt", net, {}, "velocity", env.config,
                           sensor_noise=0.1)
-    rows = noise_sweep([exact, noisy], (0.0, 0.2), episodes=32, batch=32, progress=False, cache=tmp_path / "c")
+    rows = noise_sweep([exact, noisy], (0.0, 0.2), episodes=32, progress=False, cache=tmp_path / "c")
     assert [r["trained_sigma"] for r in rows] == [0.0, 0.0, 0.1, 0.1]
     summary = summarize_sweep(rows)
     assert [(s["label"], s["sigma"]) for s in summary] == [
         ("velocity", 0.0), ("velocity", 0.2), ("velocity, trained at σ 0.1", 0.0), ("velocity, trained at σ 0.1", 0.2)]
     assert all(s["runs"] == 1 for s in summary)  # one seed each, not two seeds of one swimmer
-    again = noise_sweep([exact, noisy], (0.0, 0.2), episodes=32, batch=32, progress=False, cache=tmp_path / "c")
+    again = noise_sweep([exact, noisy], (0.0, 0.2), episodes=32, progress=False, cache=tmp_path / "c")
     assert [r["trained_sigma"] for r in again] == [0.0, 0.0, 0.1, 0.1]  # read back from the cache, still apart
 
     # a policy file from before the record existed: its study's config says how it was trained
@@ -132,8 +132,8 @@ def test_a_noise_trained_swimmer_is_kept_apart_from_an_exact_trained_one(tmp_pat
 def test_a_run_trained_with_noise_records_it_in_its_policy_and_checkpoint(tmp_path):
     from navrl.experiment.checkpoint import load_checkpoint
     from navrl.experiment.config import SwimmerConfig
-    from navrl.experiment.noise import trained_noise
     from navrl.experiment.single_run import train
+    from navrl.studies.noise import trained_noise
 
     cfg = SwimmerConfig(sensors="velocity", task="published", sensor_noise=0.1, out_dir=str(tmp_path), episodes=24,
                         workers=0, envs_per_worker=8, frames_per_batch=64, warmup_frames=128, batch_size=32,

@@ -22,12 +22,12 @@ from tensordict import TensorDict
 
 from navrl.backends.ray_collectors import CollectorWorkerError, WorkerTag
 from navrl.backends.ray_runtime import RAY_INSTALL_HINT, RayRuntime
-from navrl.backends.ray_sweep import run_on_ray
 from navrl.experiment.checkpoint import load_checkpoint
 from navrl.experiment.config import SwimmerConfig, parse_args, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.run import RunStopped
 from navrl.experiment.single_run import train
+from navrl.studies.ray_sweep import run_on_ray
 
 ROOT = Path(__file__).resolve().parents[1]
 # 2 workers x 16 swimmers, 8 steps per batch; random-policy episodes last ~30 steps, so ~1 episode per batch/worker

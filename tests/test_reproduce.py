@@ -16,10 +16,10 @@ from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from envs import FlowField
-from navrl.experiment import study
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.export import load_policy
-from navrl.experiment.wake_analysis import convection_speed
+from navrl.studies import study
+from navrl.studies.wake_analysis import convection_speed
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))

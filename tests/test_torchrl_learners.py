@@ -84,7 +84,7 @@ def test_trains_resumes_after_sigkill_exports_and_evaluates(tmp_path, algorithm)
 
     out = tmp_path / "eval.json"
     res = subprocess.run([sys.executable, str(ROOT / "recipes/evaluate.py"), str(tmp_path / "r" / "policy.pt"),
-                          "--episodes", "40", "--batch", "40", "--json", str(out)],
+                          "--episodes", "40", "--json", str(out)],
                          env=ENV, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert json.loads(out.read_text())["episodes"] == 40

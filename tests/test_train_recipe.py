@@ -56,7 +56,7 @@ def test_tiny_run_writes_logs_checkpoint_policy_and_summary(tmp_path):
     # the exported policy evaluates without the training stack, through the CLI
     out = tmp_path / "eval.json"
     res = subprocess.run([sys.executable, str(ROOT / "recipes/evaluate.py"), str(run / "policy.pt"), "--episodes",
-                          "40", "--batch", "40", "--json", str(out), "--png", str(tmp_path / "p.png")],
+                          "40", "--json", str(out), "--png", str(tmp_path / "p.png")],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert json.loads(out.read_text())["episodes"] == 40 and (tmp_path / "p.png").exists()

@@ -91,6 +91,14 @@ class CylinderNavigationEnv(EnvBase):
         if seed is not None:
             self.set_seed(seed)
 
+    def resized(self, num_swimmers: int) -> CylinderNavigationEnv:
+        """The same env (sensor set with its noise, the same flow object, task, device) with another batch size;
+        its generator is unseeded (call `set_seed`)."""
+        env = CylinderNavigationEnv(num_swimmers, sensors=self.sensors, flow=self.flow, config=self.config,
+                                    device=self.device)
+        env.sensor_set = self.sensor_set
+        return env
+
     @property
     def sensors(self) -> list[Sensor]:
         return self.swimmers.sensors

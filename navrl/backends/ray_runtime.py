@@ -1,6 +1,6 @@
 """The Ray runtime of a recipe: import Ray (an optional extra) or say how to install it, and start and stop it.
 
-Shared by the collector backend (`navrl.backends.ray_collectors`), the sweep runner (`navrl.backends.ray_sweep`)
+Shared by the collector backend (`navrl.backends.ray_collectors`), the sweep runner (`navrl.studies.ray_sweep`)
 and `benchmarks/bench_ray.py`.  Ray itself is imported only inside these functions, so the core install imports
 this module (and `navrl.experiment`) without it.
 """

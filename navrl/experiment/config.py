@@ -34,6 +34,9 @@ class RunConfig:
                                                   "choices": tuple(TASKS)})
     flow: str = field(default="", metadata={"help": "the flow: a name (cylinder_re400, double_gyre) or a navrl HDF5 "
                                                       "dataset path; empty: the task's own"})
+    area: tuple[float, ...] = field(default=(), metadata={
+        "help": "the navigation area x_min x_max y_min y_max in D instead of the task's (the flow must cover it); "
+                "a swimmer that leaves it fails", "type": float})
     sensor_noise: float = field(default=0.0, metadata={"help": "σ of Gaussian noise on the flow sensors while "
                                                                  "training, × each channel's scale (U∞ for u, v; RMS "
                                                                  "ω for ω); evaluations stay noise-free"})
@@ -124,8 +127,11 @@ class SwimmerConfig(RunConfig):
 
 
 def task_of(cfg: RunConfig) -> NavigationConfig:
-    """The task a run trains on: its preset (`--task`) with its flow (`--flow`) if one is given."""
-    return task_preset(cfg.task, flow=cfg.flow) if cfg.flow else task_preset(cfg.task)
+    """The task a run trains on: its preset (`--task`) with its flow (`--flow`) and area (`--area`) if given."""
+    overrides = {**({"flow": cfg.flow} if cfg.flow else {}), **({"area": tuple(cfg.area)} if cfg.area else {})}
+    if cfg.area and len(cfg.area) != 4:
+        raise ValueError(f"--area takes x_min x_max y_min y_max, got {tuple(cfg.area)}")
+    return task_preset(cfg.task, **overrides)
 
 
 #: the letter's (paper-era smarties) V-RACER values, one flag away from the defaults: `--paper`
@@ -150,7 +156,8 @@ def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: 
         if isinstance(value, bool):
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=value, help=f.metadata["help"])
         elif isinstance(value, tuple):
-            p.add_argument(flag, type=int, nargs="+", default=list(value), help=f.metadata["help"])
+            p.add_argument(flag, type=f.metadata.get("type", int), nargs="*" if not value else "+",
+                           default=list(value), help=f.metadata["help"])
         else:
             p.add_argument(flag, type=type(value), default=value, help=f.metadata["help"],
                            choices=f.metadata.get("choices"))

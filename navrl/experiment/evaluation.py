@@ -132,6 +132,16 @@ def _fixed_chunk(fixed: dict[str, torch.Tensor], first: int, take: int, n: int, 
          "start_time": fixed["start_time"][rows].float().reshape(n, 1)}, batch_size=[n], device=device)
 
 
+#: evaluations run their episodes in batches of at most this many swimmers
+EVAL_BATCH = 2500
+
+
+def evaluation_swimmers(episodes: int) -> int:
+    """The batch an evaluation of `episodes` runs in, ``min(episodes, EVAL_BATCH)``: what an env built for it
+    should hold (`evaluate` resizes any other)."""
+    return min(int(episodes), EVAL_BATCH)
+
+
 @torch.no_grad()
 def evaluate(
     env: CylinderNavigationEnv,
@@ -143,11 +153,14 @@ def evaluate(
     progress: bool = False,
     fixed: dict[str, torch.Tensor] | None = None,
 ) -> EvaluationResult:
-    """Run `episodes` episodes (in batches of the env's size), each exactly once, with the policy's mean action.
+    """Run `episodes` episodes (in batches of `evaluation_swimmers(episodes)`), each exactly once, with the
+    policy's mean action.
 
-    The episodes (starts, targets, phases) depend only on `seed` and the env's batch size, not on the policy, so
-    two policies evaluated with the same seed and env face the same episodes. `fixed` gives the episodes
-    instead: {"start": (E, 2), "target": (E, 2), "start_time": (E,)} (flow time at the start).
+    The episodes (starts, targets, phases) depend only on `seed` and `episodes`, not on the policy or on the
+    batch `env` was built with (an env of another size is resized: `CylinderNavigationEnv.resized`), so two
+    policies evaluated with the same seed and count face the same episodes: with `EVAL_SEED` and 2,500 episodes,
+    the common evaluation episodes of every study. `fixed` gives the episodes instead: {"start": (E, 2),
+    "target": (E, 2), "start_time": (E,)} (flow time at the start).
     """
     if episodes < 1:
         raise ValueError("episodes must be positive")
@@ -155,7 +168,9 @@ def evaluate(
         missing = {"start", "target", "start_time"} - set(fixed)
         if missing or any(len(fixed[k]) != episodes for k in ("start", "target", "start_time")):
             raise ValueError(f"fixed episodes need start, target and start_time for all {episodes} episodes")
-    n = env.batch_size[0]
+    n = evaluation_swimmers(episodes)
+    if env.batch_size[0] != n:
+        env = env.resized(n)
     env.set_seed(seed)
     chunks = math.ceil(episodes / n)
     cols: dict[str, list[torch.Tensor]] = {

@@ -69,9 +69,13 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> tuple[T
 
 
 def env_for(payload: dict, num_swimmers: int, device: torch.device | str = "cpu", task: str | None = None,
-            **kwargs) -> CylinderNavigationEnv:
-    """The env a saved policy was trained for (same sensor set and task numbers), or on the named `task` preset."""
-    config = task_preset(task) if task else task_config(payload)
+            config: NavigationConfig | None = None, **kwargs) -> CylinderNavigationEnv:
+    """The env for a saved policy (any learner's): its sensor set on the task it was trained for, or on the named
+    `task` preset, or on the task numbers `config`; `kwargs` go to the env (e.g. ``flow=``).  The one way a
+    policy's env is built."""
+    if task and config is not None:
+        raise ValueError("give task (a preset's name) or config (task numbers), not both")
+    config = config if config is not None else task_preset(task) if task else task_config(payload)
     return CylinderNavigationEnv(num_swimmers, sensors=payload["sensors"], config=config, device=device, **kwargs)
 
 

@@ -1,7 +1,7 @@
 """The wake the swimmers cross: how fast its vortex street travels, and the episode that rides it longest.
 
 The reproduction study (`recipes/reproduce.py`) reports the street's convection speed ``U_c`` beside the success
-table and draws one velocity-swimmer path in the frame moving at ``U_c`` (`navrl.experiment.figures.fig_wake_frame`):
+table and draws one velocity-swimmer path in the frame moving at ``U_c`` (`navrl.studies.figures.fig_wake_frame`):
 in that frame the shed vortices stand still, which is where a swimmer that surfs them shows it.
 """
 
@@ -17,8 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from envs.flow import FlowField
 from envs.navigation import CylinderNavigationEnv, NavigationConfig
-
-from .evaluation import EvaluationResult
+from navrl.experiment.evaluation import EvaluationResult
 
 __all__ = ["WAKE_BAND", "convection_speed", "pick_wake_path", "replay_episode"]
 

@@ -17,10 +17,9 @@ from pathlib import Path
 
 import torch
 
+from navrl.backends.ray_runtime import ray_runtime, require_ray
 from navrl.experiment.config import SwimmerConfig
 from navrl.experiment.single_run import train
-
-from .ray_runtime import ray_runtime, require_ray
 
 __all__ = ["SweepError", "run_on_ray"]
 

@@ -1,9 +1,9 @@
 """The reproduction study's pieces: its runs, their training and evaluation, and its tables and summary.
 
 `recipes/reproduce.py` tells the study top to bottom (train every swimmer x seed, evaluate, draw, export,
-summarise); what each step is built from lives here, the figures in `navrl.experiment.figures`, the wake
-measurement in `navrl.experiment.wake_analysis` and the numbers it is judged against in
-`navrl.experiment.published_results`.  Errors are raised as exceptions; the recipe turns them into its exit
+summarise); what each step is built from lives here, the figures in `navrl.studies.figures`, the wake
+measurement in `navrl.studies.wake_analysis` and the numbers it is judged against in
+`navrl.studies.published_results`.  Errors are raised as exceptions; the recipe turns them into its exit
 message.
 """
 
@@ -23,15 +23,15 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name, task_record
+from navrl.experiment.checkpoint import load_checkpoint
+from navrl.experiment.config import EVAL_SEED, SwimmerConfig
+from navrl.experiment.evaluation import EXIT_SIDES, EvaluationResult, evaluate, evaluation_swimmers
+from navrl.experiment.export import env_for, load_policy, tensorboard_scalars
+from navrl.experiment.monitor import ResumableTensorboardLogger
+from navrl.experiment.policies import naive_policy
+from navrl.experiment.schedule import plan_processes, train_in_processes
 
-from .checkpoint import load_checkpoint
-from .config import EVAL_SEED, SwimmerConfig
-from .evaluation import EXIT_SIDES, EvaluationResult, evaluate
-from .export import load_policy, tensorboard_scalars
-from .monitor import ResumableTensorboardLogger
-from .policies import naive_policy
 from .published_results import LABELS, SWIMMERS, letter_for, published_for
-from .schedule import plan_processes, train_in_processes
 
 __all__ = ["evaluate_naive", "evaluate_policy_file", "evaluate_runs", "evaluation_curves", "finite", "make_study_dirs",
            "mean_std", "parse_overrides", "print_table", "representative_runs", "save_figure", "study_configs",
@@ -43,7 +43,8 @@ Evaluations = dict[str, list[tuple[SwimmerConfig, EvaluationResult]]]
 
 # ---------------------------------------------------------------------------------------------------- the runs
 def parse_overrides(items: list[str]) -> dict:
-    """`NAME=VALUE` pairs as typed `SwimmerConfig` fields (bools: true/false; tuples: comma-separated ints).
+    """`NAME=VALUE` pairs as typed `SwimmerConfig` fields (bools: true/false; tuples: comma-separated numbers of
+    the field's type, e.g. ``hidden=64,64`` or ``area=-2,28,-10,10``).
 
     Raises `ValueError` for an item that is not ``NAME=VALUE`` with ``NAME`` a field."""
     defaults = dataclasses.asdict(SwimmerConfig())
@@ -56,7 +57,8 @@ def parse_overrides(items: list[str]) -> dict:
         if kind is bool:
             out[name] = text.lower() in ("1", "true", "yes", "on")
         elif kind is tuple:
-            out[name] = tuple(int(v) for v in text.split(","))
+            of = next(f for f in dataclasses.fields(SwimmerConfig) if f.name == name).metadata.get("type", int)
+            out[name] = tuple(of(v) for v in text.split(","))
         else:
             out[name] = kind(text)
     return out
@@ -97,7 +99,7 @@ def train_study(configs: dict[str, list[SwimmerConfig]], backend: str, ray_addre
     that failed (the others' checkpoints let ``--resume`` continue)."""
     runs = [c for cfgs in configs.values() for c in cfgs]
     if backend == "ray":
-        from navrl.backends.ray_sweep import run_on_ray  # imports Ray only when called
+        from navrl.studies.ray_sweep import run_on_ray  # imports Ray only when called
 
         t = time.perf_counter()
         run_on_ray(runs, address=ray_address)  # one train() per Ray task, 1 + workers (= 1) Ray CPUs each
@@ -110,16 +112,16 @@ def train_study(configs: dict[str, list[SwimmerConfig]], backend: str, ray_addre
 
 # ---------------------------------------------------------------------------------------------------- evaluation
 def evaluate_policy_file(path: Path, episodes: int, task: NavigationConfig, keep: int = 30) -> EvaluationResult:
-    """The exported policy on the common evaluation episodes of `task` (the batch `train` uses: one env of
-    `episodes` swimmers up to 2,500, so these are the episodes of the run's own final evaluation)."""
+    """The exported policy (of any learner) on the common evaluation episodes of `task` (they depend only on the
+    seed and the count: these are the episodes of the run's own final evaluation)."""
     policy, payload = load_policy(path)
-    env = CylinderNavigationEnv(min(episodes, 2500), sensors=payload["sensors"], config=task)
+    env = env_for(payload, evaluation_swimmers(episodes), config=task)
     return evaluate(env, policy, episodes, seed=EVAL_SEED, keep_trajectories=keep)
 
 
 def evaluate_naive(episodes: int, task: NavigationConfig, keep: int = 30) -> EvaluationResult:
     """The naive heading (straight at the target) on the same common evaluation episodes."""
-    env = CylinderNavigationEnv(min(episodes, 2500), sensors="flow_blind", config=task)
+    env = CylinderNavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind", config=task)
     return evaluate(env, naive_policy(), episodes, seed=EVAL_SEED, keep_trajectories=keep)
 
 

@@ -2,7 +2,7 @@
 
 The naive heading θ = atan2(Δy, Δx) knows nothing of the flow, so its success rate measures the task, not a
 learner: it is the cheapest check of which task definition a published number was measured on.  Every variant
-faces the same evaluation episodes (same seed and batch: the starts, targets and phases do not depend on the
+faces the same evaluation episodes (same seed and count: the starts, targets and phases do not depend on the
 task's numbers), so the rows differ only by the rule that changed.  Run by `recipes/naive_sensitivity.py`.
 """
 
@@ -13,9 +13,8 @@ from dataclasses import dataclass, replace
 from tqdm import tqdm
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_preset
-
-from .evaluation import evaluate
-from .policies import naive_policy
+from navrl.experiment.evaluation import evaluate, evaluation_swimmers
+from navrl.experiment.policies import naive_policy
 
 __all__ = ["Variant", "sensitivity_variants", "naive_sensitivity"]
 
@@ -54,15 +53,15 @@ def sensitivity_variants(flow_bounds: tuple[float, float, float, float] | None =
     return rows
 
 
-def naive_sensitivity(episodes: int, seed: int, batch: int = 2500, variants: list[Variant] | None = None,
+def naive_sensitivity(episodes: int, seed: int, variants: list[Variant] | None = None,
                       progress: bool = True) -> list[dict]:
     """Naive success (and how the failures ended) for every variant over the same `episodes` episodes."""
     variants = variants if variants is not None else sensitivity_variants()
-    flow = CylinderNavigationEnv(min(batch, episodes), sensors="flow_blind").flow  # loaded once for every row
+    flow = CylinderNavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind").flow  # loaded once for every row
     policy = naive_policy()
     rows = []
     for v in tqdm(variants, desc="naive sensitivity", unit="variant", disable=not progress):
-        env = CylinderNavigationEnv(min(batch, episodes), sensors="flow_blind", flow=flow, config=v.task)
+        env = CylinderNavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind", flow=flow, config=v.task)
         res = evaluate(env, policy, episodes, seed=seed, keep_trajectories=0)
         rows.append({"factor": v.factor, "label": v.label, "success_rate": res.success_rate,
                      "successes": int(res.success.sum()), "episodes": res.episodes,

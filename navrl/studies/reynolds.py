@@ -18,11 +18,10 @@ from pathlib import Path
 
 from envs.flow.cfd.solver import CylinderConfig
 from envs.flow.field import default_dataset_path
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
-
-from .config import EVAL_SEED
-from .evaluation import evaluate
-from .export import load_policy, task_config
+from envs.navigation import NavigationConfig
+from navrl.experiment.config import EVAL_SEED
+from navrl.experiment.evaluation import evaluate, evaluation_swimmers
+from navrl.experiment.export import env_for, load_policy, task_config
 
 __all__ = [
     "DEFAULT_DOMAIN", "FAMILY_DOMAIN", "WAKE_FAMILY", "ensure_wake", "family_domain", "generate_command",
@@ -181,8 +180,7 @@ def success_by_wake(policies: Sequence[Path], wakes: dict[float, Path], episodes
         module, payload = load_policy(path)
         config = task if task is not None else task_config(payload)
         for re, wake in sorted(wakes.items()):
-            env = CylinderNavigationEnv(min(episodes, 2500), sensors=payload["sensors"], config=config,
-                                        flow=str(wake))
+            env = env_for(payload, evaluation_swimmers(episodes), config=config, flow=str(wake))
             res = evaluate(env, module, episodes, seed=seed, keep_trajectories=0)
             seed_of = path.stem.rsplit("_seed", 1)[1] if "_seed" in path.stem else ""
             rows.append({"policy": str(path), "swimmer": payload["sensors"], "seed": seed_of, "re": re,

@@ -35,6 +35,9 @@ class Ablation:
     #: a flow ablation: the wake (Re, cells per D, solver domain (x_min, x_max, half_height) in D) from our own
     #: solver that replaces the task's flow, in training and evaluation alike; generated on demand
     wake: tuple[float, int, tuple[float, float, float]] | None = None
+    #: the stored window (x_min, x_max, y_min, y_max) in D of the flow ablation's wake; None: the solver's default
+    #: (the navigation area with a 0.5 D margin)
+    wake_window: tuple[float, float, float, float] | None = None
     #: evaluation only even with no task number changed (a flow ablation of the baseline's own policies)
     evaluation_only: bool = False
 
@@ -58,12 +61,23 @@ class Ablation:
             raise ValueError(f"{self.name} is not a flow ablation, or no data folder was given for its wake")
         re, cells, domain = self.wake
         if generate:
-            return ensure_wake(re, data_dir, cells, threads, domain)
+            extra = ("--window", *(f"{v:g}" for v in self.wake_window)) if self.wake_window else ()
+            return ensure_wake(re, data_dir, cells, threads, domain, extra=extra)
         return wake_path(re, data_dir, cells, domain)
 
 
 #: the Re = 400 wake at 32 cells per D in a domain twice as tall as the shipped one (±16 D: blockage 3.1 %)
 TALL_WAKE = (400.0, 32, (-8.0, 22.0, 16.0))
+#: the Re = 400 wake in a domain long and tall enough to store a much larger window (issue 29): inlet 16 D
+#: upstream, outlet 36 D downstream (its sponge from 31 D), walls at ±16 D
+LARGE_AREA_WAKE = (400.0, 32, (-16.0, 36.0, 16.0))
+#: its stored window, and the navigation area trained and judged on it: x ∈ [−2, 28], y ∈ [−10, 10] (ours
+#: [−2, 14] × [−6, 6]: 3.1 times the area), the same 0.5 D margin as the shipped wake's
+LARGE_WINDOW = (-2.5, 28.5, -10.5, 10.5)
+LARGE_AREA = (-2.0, 28.0, -10.0, 10.0)
+#: the family's domain (`navrl.studies.reynolds.FAMILY_DOMAIN`; repeated here as a literal so that this table of
+#: ablations imports nothing heavy)
+_FAMILY_DOMAIN = (-16.0, 22.0, 16.0)
 
 #: the ablations the two studies call for (see docs/study.md, "Ablations"); each is run by
 #: ``python recipes/ablations.py run <name>`` and lands in results/ablations/<name>/
@@ -91,6 +105,14 @@ ABLATIONS = {a.name: a for a in (
     *(Ablation(f"{s}_gamma{g}", s, f"discount gamma = {g} (ours 0.995), all else ours", ("--set", f"gamma={g}"))
       for g in ("1", "0.999") for s in ("flow_blind", "vorticity")),
     Ablation("velocity_gamma1", "velocity", "discount gamma = 1 (ours 0.995), all else ours", ("--set", "gamma=1")),
+    # the area, trained (issue 29): a larger stored wake and a navigation area 3.1 times ours
+    Ablation("flow_blind_large_area", "flow_blind", "the area: x ∈ [−2, 28], y ∈ [−10, 10] (ours [−2, 14] × "
+             "[−6, 6]) on our Re = 400 wake stored over it, trained and evaluated on it",
+             ("--set", "area=" + ",".join(f"{v:g}" for v in LARGE_AREA)), wake=LARGE_AREA_WAKE,
+             wake_window=LARGE_WINDOW),
+    # the wake's share (issue 29): the middle rows trained on the family's Re = 100 and Re = 200 wakes
+    *(Ablation(f"{s}_re{re}", s, f"the wake: our Re = {re} wake (the family's domain), trained and evaluated on it",
+               wake=(float(re), 32, _FAMILY_DOMAIN)) for re in (100, 200) for s in ("flow_blind", "vorticity")),
 )}
 
 

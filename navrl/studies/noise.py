@@ -24,10 +24,10 @@ from tqdm.auto import tqdm
 
 from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_numbers
 from envs.navigation.flows import channel_scales
+from navrl.experiment.config import EVAL_SEED
+from navrl.experiment.evaluation import evaluate, evaluation_swimmers
+from navrl.experiment.export import env_for, load_policy, task_config
 
-from .config import EVAL_SEED
-from .evaluation import evaluate
-from .export import load_policy, task_config
 from .study import mean_std
 
 __all__ = ["NOISE_LEVELS", "monotone", "noise_sweep", "summarize_sweep", "sweep_label", "trained_noise"]
@@ -70,7 +70,6 @@ def noise_sweep(
     episodes: int = 12_500,
     task: NavigationConfig | None = None,
     seed: int = EVAL_SEED,
-    batch: int = 2500,
     progress: bool = True,
     cache: Path | None = None,
 ) -> list[dict]:
@@ -97,7 +96,7 @@ def noise_sweep(
             bar.update(len(sigmas))
             continue
         swimmer, run_seed = _swimmer_seed(path, payload)
-        env0 = CylinderNavigationEnv(min(batch, episodes), sensors=payload["sensors"], config=config)
+        env0 = env_for(payload, evaluation_swimmers(episodes), config=config)
         clean = evaluate(env0, module, episodes, seed=seed, keep_trajectories=0)
         fixed = {"start": clean.start, "target": clean.target, "start_time": clean.start_time}
         scales = channel_scales(env0.flow, config.area)

@@ -1,8 +1,8 @@
 """What the reproduction study is judged against: the letter's and the published version's success rates.
 
-One home for these numbers because the study's tables (`navrl.experiment.study`) and its figures
-(`navrl.experiment.figures`) both print them beside ours; a leaf module, so the figures (imported by every training
-run) need not import the study's orchestration.
+One home for these numbers because the study's tables (`navrl.studies.study`) and its figures
+(`navrl.studies.figures`) both print them beside ours; a leaf module, so the figures need not import the study's
+orchestration.  No training run imports it.
 """
 
 from __future__ import annotations
