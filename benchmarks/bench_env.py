@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401
-from envs.navigation import CylinderNavigationEnv
+from envs.navigation import NavigationEnv
 
 
 def timed(fn, steps: int, repeats: int = 3) -> float:
@@ -32,7 +32,7 @@ def timed(fn, steps: int, repeats: int = 3) -> float:
 
 
 def bench_batched(n: int, sensors: str, device: str) -> tuple[float, float]:
-    env = CylinderNavigationEnv(n, sensors=sensors, device=device, seed=0)
+    env = NavigationEnv(n, sensors=sensors, device=device, seed=0)
     td = env.reset()
     action = torch.full((n, 1), 1.2, device=device)
     sync = torch.cuda.synchronize if env.device.type == "cuda" else (lambda: None)

@@ -3,7 +3,7 @@
     OMP_NUM_THREADS=1 python benchmarks/bench_multirun.py                       # K = 1, 2, 5, 15
     OMP_NUM_THREADS=1 python benchmarks/bench_multirun.py --ks 1 5 --e2e-episodes 0   # learner only
 
-Every run uses `SwimmerConfig()`'s defaults read at run time (B, memory, network, compile, fused Adam), with
+Every run uses `VRACERConfig()`'s defaults read at run time (B, memory, network, compile, fused Adam), with
 `workers=0` (in-process collection: what stacked runs do and what they equal).  Three measurements:
 
 1. learner, the steady state of a long run.  Each memory is warmed with real collected episodes to `N_min`
@@ -41,7 +41,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from navrl.experiment.config import SwimmerConfig, task_of
+from navrl.experiment.config import VRACERConfig, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.schedule import plan_processes, train_in_processes
 from navrl.experiment.single_run import train
@@ -53,13 +53,13 @@ from navrl.vracer.refer import vracer_terms
 from navrl.vracer.stacked_adam import StackedAdam
 
 
-def base_config(args, **overrides) -> SwimmerConfig:
-    return dataclasses.replace(SwimmerConfig(), sensors=args.sensors, workers=0, progress=False, eval_every=10**9,
+def base_config(args, **overrides) -> VRACERConfig:
+    return dataclasses.replace(VRACERConfig(), sensors=args.sensors, workers=0, progress=False, eval_every=10**9,
                                checkpoint_every=10**9, **overrides)
 
 
 # ------------------------------------------------------------------------------------------------ 1. learner
-def single_learner(cfg: SwimmerConfig) -> VRACERTrainer:
+def single_learner(cfg: VRACERConfig) -> VRACERTrainer:
     """The learner `train(cfg)` builds (`make_learner`), its memory warmed to N_min."""
     ac, trainer = make_learner(cfg, task_of(cfg))
     collector = make_collector(cfg, ac.policy, seed=cfg.seed)
@@ -70,7 +70,7 @@ def single_learner(cfg: SwimmerConfig) -> VRACERTrainer:
     return trainer
 
 
-def stacked_learner(configs: list[SwimmerConfig]) -> MultiRunTrainer:
+def stacked_learner(configs: list[VRACERConfig]) -> MultiRunTrainer:
     """A `MultiRunTrainer` whose memories are warmed to N_min (collection only, no steps)."""
     trainer = MultiRunTrainer(configs, progress=False)
     while min(r.owed for r in trainer.runs) == 0:
@@ -132,7 +132,7 @@ def bench_learner(args, tmp: Path) -> dict:
     return out
 
 
-def _time_share(args, configs: list[SwimmerConfig], barrier, results) -> None:
+def _time_share(args, configs: list[VRACERConfig], barrier, results) -> None:
     """In a spawned process: warm one stack of `configs`, wait for the other processes, time its steps."""
     torch.set_num_threads(args.threads)
     st = stacked_learner(configs)
@@ -189,7 +189,7 @@ def baddbmm_core(batched_net, params, buffers, observation, action, behavior_loc
 
 def bench_variants(args, st: MultiRunTrainer, k: int) -> dict:
     """Swap pieces of one warmed stacked learner and time each (best of rounds, interleaved)."""
-    if args.sensors not in ("velocity", "vorticity", "flow_blind") or SwimmerConfig().activation != "softsign":
+    if args.sensors not in ("velocity", "vorticity", "flow_blind") or VRACERConfig().activation != "softsign":
         return {}
     learner = st.learner
     everyone = list(range(k))
@@ -292,7 +292,7 @@ def main(argv: list[str] | None = None) -> dict:
     results = {"machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                            "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
                            "load_average_at_start": os.getloadavg()},
-               "defaults": {k: v for k, v in dataclasses.asdict(SwimmerConfig()).items()
+               "defaults": {k: v for k, v in dataclasses.asdict(VRACERConfig()).items()
                             if k in ("batch_size", "memory_size", "warmup_frames", "hidden", "activation", "compile",
                                      "envs_per_worker", "frames_per_batch")}}
     try:

@@ -8,7 +8,7 @@ as soon as its collectors deliver more than F x (gradient steps/s); docs/benchma
 exactly these three measurements.
 
 Each collection row is the recipe's own collector (`navrl.experiment.factories.make_collector`, the default
-`SwimmerConfig`: 64 swimmers per worker, 256 transitions per batch) with the recipe's weight push after every
+`VRACERConfig`: 64 swimmers per worker, 256 transitions per batch) with the recipe's weight push after every
 batch, but no learner: transitions/s counts what reaches the driver over `--seconds` after a warm-up of a few batches
 (start-up of processes, actors and Ray itself excluded).  "sync ms" is the driver-side wall time of one
 `update_policy_weights_()` call (mean over the window).  The learner row times `VRACERTrainer.step` (B = 256)
@@ -27,19 +27,19 @@ import time
 
 import torch
 
-from envs.navigation import CylinderNavigationEnv
+from envs.navigation import NavigationEnv
 from navrl.backends.ray_runtime import ray_runtime, require_ray
-from navrl.experiment.config import SwimmerConfig, task_of
+from navrl.experiment.config import VRACERConfig, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.vracer.networks import make_actor_critic
 
 WARMUP_BATCHES = 4
 
 
-def collection_rate(cfg: SwimmerConfig, seconds: float) -> tuple[float, float, int]:
+def collection_rate(cfg: VRACERConfig, seconds: float) -> tuple[float, float, int]:
     """(transitions/s at the driver, mean ms per weight push, batches) for one backend and worker count."""
     torch.manual_seed(0)
-    ac = make_actor_critic(CylinderNavigationEnv(1, sensors=cfg.sensors).swimmers.obs_dim, 1, **cfg.net_kwargs())
+    ac = make_actor_critic(NavigationEnv(1, sensors=cfg.sensors).swimmers.obs_dim, 1, **cfg.net_kwargs())
     collector = make_collector(cfg, ac.policy, seed=0)
     frames, syncs, batches, t0 = 0, [], 0, None
     try:
@@ -64,7 +64,7 @@ def collection_rate(cfg: SwimmerConfig, seconds: float) -> tuple[float, float, i
     return frames / wall, 1e3 * statistics.fmean(syncs), batches
 
 
-def learner_rate(cfg: SwimmerConfig, seconds: float) -> float:
+def learner_rate(cfg: VRACERConfig, seconds: float) -> float:
     """Gradient steps/s of the recipe's V-RACER step on a memory holding collected episodes."""
     ac, trainer = make_learner(dataclasses.replace(cfg, seed=0, warmup_frames=4096), task_of(cfg))
     buffer = trainer.buffer
@@ -95,7 +95,7 @@ def main() -> None:
     require_ray()
     torch.set_num_threads(1)
     mp.set_start_method("fork", force=True)  # as the recipe does for its local workers
-    base = SwimmerConfig(sensors=args.sensors, compile=args.compile, progress=False)
+    base = VRACERConfig(sensors=args.sensors, compile=args.compile, progress=False)
     print(f"load average (1, 5, 15 min) at the start: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"{args.sensors} swimmers, {base.envs_per_worker} per worker, {base.frames_per_batch} transitions per "
           f"batch, {args.seconds:g} s per row; torch {torch.__version__}, ray {require_ray().__version__}")

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_training.py [--episodes 1500] [--sensors velocity] [--workers 0 1 2] [--profile]
 
-Each row is a real `navrl.experiment.single_run.train` run of the default `SwimmerConfig` (compiled learner, the
+Each row is a real `navrl.experiment.single_run.train` run of the default `VRACERConfig` (compiled learner, the
 recipe's collector) for a short episode budget, periodic evaluation off; transitions/s and gradient steps/s are measured
 by the run itself over its whole loop (warm-up, compilation and collection included). `--profile` adds a cProfile
 breakdown of the in-process (0-worker) run: learner step parts, collection, logging.
@@ -18,7 +18,7 @@ import tempfile
 
 import torch
 
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import VRACERConfig
 from navrl.experiment.single_run import train
 
 GROUPS = {
@@ -49,7 +49,7 @@ def main() -> None:
     p.add_argument("--workers", type=int, nargs="*", default=[0, 1, 2])
     p.add_argument("--profile", action="store_true")
     args = p.parse_args()
-    base = SwimmerConfig(sensors=args.sensors, episodes=args.episodes, eval_every=10**9, checkpoint_every=10**9,
+    base = VRACERConfig(sensors=args.sensors, episodes=args.episodes, eval_every=10**9, checkpoint_every=10**9,
                          final_eval_episodes=100, progress=False)
     print(f"default recipe, {args.sensors}, {args.episodes} episodes per row, torch {torch.__version__}")
     print(f"{'workers':>7s} {'transitions/s':>14s} {'grad steps/s':>13s} {'wall s':>8s} {'transitions':>12s}")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from envs.navigation import CylinderNavigationEnv, task_preset, task_record
+from envs.navigation import NavigationEnv, task_preset, task_record
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.export import load_policy
@@ -59,8 +59,8 @@ def main(argv: list[str] | None = None) -> dict:
     groups = {"transfer": velocity_policies(args.cylinder), "retrained": velocity_policies(args.gyre)}
     if not groups["transfer"]:
         raise SystemExit(f"error: no velocity policies in {args.cylinder}/policies/")
-    env = CylinderNavigationEnv(evaluation_swimmers(args.episodes), sensors="velocity", config=task)
-    naive = evaluate(CylinderNavigationEnv(env.batch_size[0], sensors="flow_blind", config=task, flow=env.flow),
+    env = NavigationEnv(evaluation_swimmers(args.episodes), sensors="velocity", config=task)
+    naive = evaluate(NavigationEnv(env.batch_size[0], sensors="flow_blind", config=task, flow=env.flow),
                      naive_policy(), args.episodes, seed=args.seed, keep_trajectories=30)
     rows = [{"group": "naive", "policy": "", "success_rate": naive.success_rate, **naive.failure_breakdown()}]
     results = {"naive": [naive]}
@@ -130,7 +130,7 @@ def naive_settings(seed: int, episodes: int = 4000) -> list[dict]:
     """The naive heading's success under each of `SETTINGS`, on the same seed and batch (2,000 swimmers)."""
     rows = []
     for label, overrides in SETTINGS:
-        env = CylinderNavigationEnv(2000, sensors="flow_blind", config=task_preset("double_gyre", **overrides))
+        env = NavigationEnv(2000, sensors="flow_blind", config=task_preset("double_gyre", **overrides))
         res = evaluate(env, naive_policy(), episodes, seed=seed, keep_trajectories=0)
         rows.append({"setting": label, "overrides": {k: list(v) if isinstance(v, tuple) else v
                                                      for k, v in overrides.items()},

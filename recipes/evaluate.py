@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from envs.navigation import TASKS, CylinderNavigationEnv, sensor_set_names, task_record
+from envs.navigation import TASKS, NavigationEnv, sensor_set_names, task_record
 from navrl.experiment.checkpoint import CheckpointError
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, load_policy
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     batch = evaluation_swimmers(args.episodes)  # the episodes depend only on --seed and --episodes
     if args.policy == "naive":
         policy, name = naive_policy(), "naive"
-        env = CylinderNavigationEnv(batch, sensors=args.sensors, device=args.device, task=args.task or "letter",
+        env = NavigationEnv(batch, sensors=args.sensors, device=args.device, task=args.task or "letter",
                                     flow=args.flow)
     else:
         if not args.checkpoint:

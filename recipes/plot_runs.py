@@ -1,4 +1,4 @@
-"""Compare training runs from their TensorBoard event files, e.g. the defaults against `--paper`.
+"""Compare training runs from their TensorBoard event files, e.g. the defaults against `--letter-vracer`.
 
     python recipes/plot_runs.py default=runs/tensorboard/velocity_seed0 paper=runs/tensorboard/velocity_paper \
         --out curves.png [--tags train/success_rate_avg201 eval/success_rate]

@@ -5,13 +5,13 @@
     OMP_NUM_THREADS=1 python recipes/reproduce.py --quick         # every output in < 15 min on 2 cores (small budget)
     python recipes/reproduce.py --swimmers velocity --seeds 3 --episodes 5000 --out results/velocity_only
     python recipes/reproduce.py --resume                          # continue an interrupted study
-    python recipes/reproduce.py --paper --out results/paper       # the letter's V-RACER values (lr, N, N_min, F)
+    python recipes/reproduce.py --letter-vracer --out results/paper   # the letter's V-RACER values (lr, N, N_min, F)
     python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.studies.ray_sweep)
 
 Training: the runs train in stacks with stacked parameters (`navrl.experiment.stacked_runs`, equal to separate
 `train(cfg)` runs up to floating-point noise), in `--processes` processes side by side (default: one per core, one
 torch thread each), the runs dealt to processes and stacks so that the slowest process finishes first
-(`navrl.experiment.schedule`); every hyper-parameter is `SwimmerConfig()`'s default at run time, `--set
+(`navrl.experiment.schedule`); every hyper-parameter is `VRACERConfig()`'s default at run time, `--set
 NAME=VALUE` overrides any of them, and `--task` picks the task preset (letter: success within D/12; published:
 D/6).  Evaluation: each run on `--eval-episodes` (2,500) deterministic episodes with the common evaluation seed,
 the naive policy on `--naive-episodes` (12,500).
@@ -40,8 +40,8 @@ from pathlib import Path
 import torch
 
 from envs import FlowField
-from envs.navigation import TASKS, CylinderNavigationEnv, task_name
-from navrl.experiment.config import PAPER, SwimmerConfig, task_of
+from envs.navigation import TASKS, NavigationEnv, task_name
+from navrl.experiment.config import LETTER_VRACER, VRACERConfig, task_of
 from navrl.experiment.export import export_run_outputs
 from navrl.experiment.monitor import ResumableTensorboardLogger
 from navrl.studies.figures import (
@@ -87,7 +87,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, default=None, help="seeds per swimmer, 0 … N−1 (default 5; --quick 2)")
     p.add_argument("--first-seed", type=int, default=0, help="first training seed")
     p.add_argument("--episodes", type=int, default=None,
-                   help=f"training episodes per run (default SwimmerConfig().episodes = {SwimmerConfig().episodes})")
+                   help=f"training episodes per run (default VRACERConfig().episodes = {VRACERConfig().episodes})")
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per run (default 2500)")
     p.add_argument("--naive-episodes", type=int, default=None, help="evaluation episodes of the naive policy "
                                                                     "(default 12500)")
@@ -99,10 +99,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
     p.add_argument("--quick", action="store_true", help="small budget, every figure, < 15 min on 2 cores")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
-                   help="override SwimmerConfig fields of every run, e.g. --set warmup_frames=4096 lr=3e-4")
-    p.add_argument("--paper", action="store_true",
-                   help="the letter's V-RACER values for every run (navrl.experiment.config.PAPER: " +
-                        ", ".join(f"{k}={v:g}" for k, v in PAPER.items()) + "); --set and --quick still win")
+                   help="override VRACERConfig fields of every run, e.g. --set warmup_frames=4096 lr=3e-4")
+    p.add_argument("--letter-vracer", action="store_true",
+                   help="the letter's V-RACER values for every run (navrl.experiment.config.LETTER_VRACER: " +
+                        ", ".join(f"{k}={v:g}" for k, v in LETTER_VRACER.items()) + "); --set and --quick still win")
     p.add_argument("--resume", action="store_true", help="continue the runs found in <out>/runs")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: stacked runs in --processes processes on this machine; ray: one train() per Ray task")
@@ -115,14 +115,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     quick = QUICK if args.quick else {}
     args.seeds = args.seeds if args.seeds is not None else quick.get("seeds", 5)
-    args.episodes = args.episodes if args.episodes is not None else quick.get("episodes", SwimmerConfig().episodes)
-    args.eval_episodes = args.eval_episodes or quick.get("eval_episodes", SwimmerConfig().final_eval_episodes)
+    args.episodes = args.episodes if args.episodes is not None else quick.get("episodes", VRACERConfig().episodes)
+    args.eval_episodes = args.eval_episodes or quick.get("eval_episodes", VRACERConfig().final_eval_episodes)
     args.naive_episodes = args.naive_episodes or quick.get("naive_episodes", 12_500)
     try:
         overrides = parse_overrides(args.set)
     except ValueError as err:
         p.error(str(err))
-    args.overrides = {**(PAPER if args.paper else {}), **quick.get("set", {}), **overrides,
+    args.overrides = {**(LETTER_VRACER if args.letter_vracer else {}), **quick.get("set", {}), **overrides,
                       **({"flow": args.flow} if args.flow else {})}
     if args.seeds < 1 or args.episodes < 1 or args.eval_episodes < 1 or args.naive_episodes < 1:
         p.error("--seeds, --episodes, --eval-episodes and --naive-episodes must be positive")
@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> dict:
     # 3. figures: each swimmer's representative run is its median-success seed; the wake path is the velocity
     #    swimmer's episode that stays longest in the wake, drawn in the frame moving with the vortex street (a
     #    cylinder wake only: the double gyre has no street to ride)
-    flow = CylinderNavigationEnv(1, sensors="velocity", config=task).flow
+    flow = NavigationEnv(1, sensors="velocity", config=task).flow
     representative, policies = representative_runs(evals, runs_dir)
     wake = convection_speed(flow) if isinstance(flow, FlowField) and task.cylinder_radius > 0 else None
     if wake is not None:

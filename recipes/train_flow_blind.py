@@ -11,10 +11,10 @@ The whole story (env, policy, collector, ReF-ER memory, V-RACER loss, optimiser,
 
 import sys
 
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import VRACERConfig
 from navrl.experiment.single_run import main
 
-CONFIG = SwimmerConfig(sensors="flow_blind")
+CONFIG = VRACERConfig(sensors="flow_blind")
 
 if __name__ == "__main__":
     sys.exit(main(CONFIG, description=__doc__))

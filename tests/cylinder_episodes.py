@@ -39,9 +39,9 @@ RTOL, ATOL = 1e-4, 1e-5
 def rollout(task: str, sensors: str, n: int = 32, steps: int = 120, seed: int = 7) -> dict:
     """The case's record: integers (episodes, finished count) and per-step float means (see the module docstring);
     also the sha256 of the integer keys' raw bytes, in the old record's format, under ``"integer_hashes"``."""
-    from envs.navigation import CylinderNavigationEnv
+    from envs.navigation import NavigationEnv
 
-    env = CylinderNavigationEnv(n, sensors=sensors, task=task, seed=seed)
+    env = NavigationEnv(n, sensors=sensors, task=task, seed=seed)
     gen = torch.Generator().manual_seed(seed + 1)
     td = env.reset()
     digests = {k: hashlib.sha256() for k in INTEGER_KEYS}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from envs.navigation import CylinderNavigationEnv
+from envs.navigation import NavigationEnv
 from envs.navigation.render import animate_rollout, plot_trajectories
 from navrl.experiment.evaluation import evaluate
 from navrl.experiment.policies import naive_policy
@@ -25,7 +25,7 @@ def test_naive_policy_points_at_the_target():
 
 
 def test_evaluation_is_reproducible_and_complete():
-    env = CylinderNavigationEnv(50, sensors="flow_blind")
+    env = NavigationEnv(50, sensors="flow_blind")
     a = evaluate(env, naive_policy(), 120, seed=5, keep_trajectories=7)
     b = evaluate(env, naive_policy(), 120, seed=5, keep_trajectories=7)
     assert a.episodes == 120
@@ -46,7 +46,7 @@ def test_evaluation_is_reproducible_and_complete():
 
 
 def test_pictures_are_written(tmp_path):
-    env = CylinderNavigationEnv(6, sensors="flow_blind")
+    env = NavigationEnv(6, sensors="flow_blind")
     res = evaluate(env, naive_policy(), 6, seed=0, keep_trajectories=6)
     fig = plot_trajectories(env.flow, res.trajectories.numpy(), res.success.numpy(), res.target.numpy())
     fig.savefig(tmp_path / "paths.png")
@@ -86,7 +86,7 @@ def test_evaluation_records_which_edge_each_exit_crosses_and_where(theta, edge):
 
     from navrl.experiment.evaluation import EXIT_SIDES
 
-    env = CylinderNavigationEnv(64, sensors="flow_blind", task="published", swim_speed=3.0)
+    env = NavigationEnv(64, sensors="flow_blind", task="published", swim_speed=3.0)
     policy = TensorDictModule(_ConstantHeading(theta), in_keys=["position"], out_keys=["action"])
     res = evaluate(env, policy, 64, seed=3, keep_trajectories=0)
     shares = res.end_breakdown()
@@ -109,7 +109,7 @@ def test_timeouts_are_located_by_their_loop():
 
     from envs.navigation import TIMEOUT
 
-    env = CylinderNavigationEnv(32, sensors="flow_blind", task="published", swim_speed=1.0)
+    env = NavigationEnv(32, sensors="flow_blind", task="published", swim_speed=1.0)
     policy = TensorDictModule(_ConstantHeading(np.pi), in_keys=["position"], out_keys=["action"])
     res = evaluate(env, policy, 32, seed=4, keep_trajectories=0)
     timed_out = res.failure == TIMEOUT
@@ -123,9 +123,9 @@ def test_the_episodes_depend_only_on_the_seed_and_the_count():
     """Whatever batch the env was built with, an evaluation of E episodes runs the same E episodes (in batches of
     min(E, 2,500)): the common evaluation episodes are a seed and a count."""
     policy = naive_policy()
-    ref = evaluate(CylinderNavigationEnv(48, sensors="flow_blind", task="published"), policy, 48, seed=11)
+    ref = evaluate(NavigationEnv(48, sensors="flow_blind", task="published"), policy, 48, seed=11)
     for built in (1, 7, 100):
-        res = evaluate(CylinderNavigationEnv(built, sensors="flow_blind", task="published"), policy, 48, seed=11)
+        res = evaluate(NavigationEnv(built, sensors="flow_blind", task="published"), policy, 48, seed=11)
         assert torch.equal(res.start, ref.start) and torch.equal(res.target, ref.target)
         assert torch.equal(res.start_time, ref.start_time) and torch.equal(res.success, ref.success)
         assert torch.equal(res.failure, ref.failure)

@@ -14,7 +14,7 @@ from torchrl.envs.utils import check_env_specs
 import envs  # noqa: F401  (registers the gymnasium ids)
 from envs.flow.analytic import ANALYTIC_CHANNELS, DoubleGyre
 from envs.flow.field import FlowFieldError
-from envs.navigation import TASKS, CylinderNavigationEnv, task_preset
+from envs.navigation import TASKS, NavigationEnv, task_preset
 from envs.navigation.flows import build_flow, velocity_scale
 
 
@@ -82,7 +82,7 @@ def test_double_gyre_matches_the_published_numbers_and_its_walls_are_streamlines
 def test_gyre_task_env_gymnasium_and_errors():
     cfg = TASKS["double_gyre"]
     assert cfg.flow == "double_gyre" and cfg.success_radius == pytest.approx(1 / 50) and cfg.cylinder_radius == 0
-    env = CylinderNavigationEnv(16, sensors="velocity_gradient", task="double_gyre", seed=3)
+    env = NavigationEnv(16, sensors="velocity_gradient", task="double_gyre", seed=3)
     assert isinstance(env.flow, DoubleGyre)
     check_env_specs(env)
     td = env.rollout(50, break_when_any_done=False)
@@ -98,7 +98,7 @@ def test_gyre_task_env_gymnasium_and_errors():
     with pytest.raises(ValueError, match="unknown flow"):
         build_flow(cfg, ("u", "v"), "no_such_flow")
     with pytest.raises(FlowFieldError, match="does not contain"):
-        CylinderNavigationEnv(2, sensors="velocity", flow=DoubleGyre.for_swimmer(1.0), task="letter")
+        NavigationEnv(2, sensors="velocity", flow=DoubleGyre.for_swimmer(1.0), task="letter")
     with pytest.raises(FlowFieldError, match="no channels"):
         DoubleGyre.for_swimmer(1.0, channels=("u", "v", "p"))
 
@@ -107,9 +107,9 @@ def test_gyre_task_env_gymnasium_and_errors():
 def test_a_dataset_path_is_a_flow_and_the_cylinder_flow_name_loads_the_packaged_wake():
     from envs.flow.field import default_dataset_path
 
-    by_name = CylinderNavigationEnv(8, sensors="velocity", task="published", seed=1)
+    by_name = NavigationEnv(8, sensors="velocity", task="published", seed=1)
     path_task = task_preset("published", flow=str(default_dataset_path()))
-    by_path = CylinderNavigationEnv(8, sensors="velocity", config=path_task, seed=1)
+    by_path = NavigationEnv(8, sensors="velocity", config=path_task, seed=1)
     torch.manual_seed(0)
     a = by_name.rollout(20, break_when_any_done=False)
     torch.manual_seed(0)
@@ -128,7 +128,7 @@ def test_a_flow_mixture_puts_each_episode_in_one_member():
                                        (-3.0, 15.0), (-7.0, 7.0), (15, 19), period, 8)
 
     mix = FlowMixture([stream(0.2, 2.0), stream(-0.2, 5.0)], ["east", "west"])
-    env = CylinderNavigationEnv(512, sensors="velocity", task="published", flow=mix, seed=0)
+    env = NavigationEnv(512, sensors="velocity", task="published", flow=mix, seed=0)
     td = env.reset()
     which = env.swimmers.which
     assert 200 < int(which.sum()) < 312  # about half in each member
@@ -159,7 +159,7 @@ def test_comma_joined_datasets_build_a_mixture(tmp_path):
         paths.append(write_dataset(tmp_path / f"s{i}.h5", fields, -3.0, -7.0, 0.5, 0.5, period / 4,
                                    {"re": 100.0 * (i + 1), "u_inf": u0, "shedding_period": period}))
     task = task_preset("published", flow=f"{paths[0]},{paths[1]}")
-    env = CylinderNavigationEnv(64, sensors="velocity", config=task, seed=0)
+    env = NavigationEnv(64, sensors="velocity", config=task, seed=0)
     assert isinstance(env.flow, FlowMixture) and env.flow.members == 2
     obs = env.reset()["observation"][:, 2]
     assert {round(v, 3) for v in obs.tolist()} == {0.2, 0.3}  # float16 storage: 0.2 to 3 decimals
@@ -182,7 +182,7 @@ def test_planner_on_the_analytic_gyre():
     lower = ((eps["start"] - eps["target"]).norm(dim=-1) - task.success_radius) / fastest
     assert (topt >= lower - 1e-9).all()
     oracle = oracle_policy(plans, gyre, dt=task.dt, capture_dt=task.dt)
-    env = CylinderNavigationEnv(24, sensors="velocity", config=task)
+    env = NavigationEnv(24, sensors="velocity", config=task)
     fixed = {"start": eps["start"], "target": eps["target"], "start_time": eps["phase"]}
     res = evaluate(env, oracle, 24, seed=0, fixed=fixed)
     assert res.success_rate > 0.9

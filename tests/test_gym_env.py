@@ -11,7 +11,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 import envs  # noqa: F401  (registers navrl/CylinderWake-v0)
-from envs.navigation import CylinderNavigationEnv
+from envs.navigation import NavigationEnv
 
 
 @pytest.mark.parametrize("sensors", ["flow_blind", "vorticity", "velocity"])
@@ -38,7 +38,7 @@ def test_final_info_reports_the_outcome():
 
 def test_same_dynamics_as_the_batched_env():
     genv = gym.make("navrl/CylinderWake-v0", sensors="velocity").unwrapped
-    tenv = CylinderNavigationEnv(1, sensors="velocity")
+    tenv = NavigationEnv(1, sensors="velocity")
     opts = {"start": (4.2, -1.5), "target": (5.5, 2.5), "start_time": 1.7}
     obs, _ = genv.reset(seed=0, options=opts)
     from tensordict import TensorDict

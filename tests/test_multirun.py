@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDict
 
 from navrl.experiment.checkpoint import load_checkpoint
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import VRACERConfig
 from navrl.experiment.single_run import train
 from navrl.experiment.stacked_runs import MultiRunTrainer, check_stackable, train_many
 from navrl.vracer.loss import VRACERLoss
@@ -86,7 +86,7 @@ def assert_same(a, b, where: str = "", rtol: float = 0.0) -> None:
         assert a == b, f"{where}: {a!r} != {b!r}"
 
 
-def compare_runs(single_dir: Path, stacked_dir: Path, cfg: SwimmerConfig) -> None:
+def compare_runs(single_dir: Path, stacked_dir: Path, cfg: VRACERConfig) -> None:
     """A stacked run against the same run alone: what is discrete exactly, the floats to `RUN_RTOL`."""
     a = load_checkpoint(single_dir / cfg.run_name / "checkpoint.pt", kind="training")
     b = load_checkpoint(stacked_dir / cfg.run_name / "checkpoint.pt", kind="training")
@@ -99,7 +99,7 @@ def compare_runs(single_dir: Path, stacked_dir: Path, cfg: SwimmerConfig) -> Non
         assert_same(sa[key], sb[key], key, RUN_RTOL)
 
 
-def run_both(tmp_path: Path, configs: list[SwimmerConfig]) -> tuple[Path, Path, list[dict]]:
+def run_both(tmp_path: Path, configs: list[VRACERConfig]) -> tuple[Path, Path, list[dict]]:
     single, stacked = tmp_path / "single", tmp_path / "stacked"
     for cfg in configs:
         train(dataclasses.replace(cfg, out_dir=str(single)))
@@ -110,7 +110,7 @@ def run_both(tmp_path: Path, configs: list[SwimmerConfig]) -> tuple[Path, Path, 
 def test_two_stacked_runs_equal_two_separate_runs(tmp_path):
     """The acceptance test: a 2-run batch equals 2 separate short `train(cfg)` runs (workers = 0): the same
     episodes, outcomes and counts exactly, the floats to `RUN_RTOL`."""
-    configs = [SwimmerConfig(sensors="velocity", seed=s, episodes=120, **TINY) for s in (0, 1)]
+    configs = [VRACERConfig(sensors="velocity", seed=s, episodes=120, **TINY) for s in (0, 1)]
     single, stacked, summaries = run_both(tmp_path, configs)
     for cfg, summary in zip(configs, summaries, strict=True):
         compare_runs(single, stacked, cfg)
@@ -127,7 +127,7 @@ def test_two_stacked_runs_equal_two_separate_runs(tmp_path):
 def test_runs_with_different_budgets_freeze_at_their_own(tmp_path):
     """A run that reaches its budget freezes (no more episodes or steps) while the other goes on; both still
     equal their separate runs."""
-    configs = [SwimmerConfig(sensors="flow_blind", seed=s, episodes=n, **TINY) for s, n in ((2, 40), (3, 140))]
+    configs = [VRACERConfig(sensors="flow_blind", seed=s, episodes=n, **TINY) for s, n in ((2, 40), (3, 140))]
     single, stacked, summaries = run_both(tmp_path, configs)
     for cfg in configs:
         compare_runs(single, stacked, cfg)
@@ -141,7 +141,7 @@ def test_a_single_runs_checkpoint_resumes_inside_a_stack(tmp_path):
     would continue alone, to `RUN_RTOL` (and, by the tests above, stacked checkpoints are the single runs'
     checkpoints).  The
     two runs have different sensor sets of one observation size (vorticity, velocity), which share a stack."""
-    first = [SwimmerConfig(sensors=name, seed=s, episodes=50, **TINY)
+    first = [VRACERConfig(sensors=name, seed=s, episodes=50, **TINY)
              for name, s in (("vorticity", 4), ("velocity", 5))]
     for cfg in first:
         train(dataclasses.replace(cfg, out_dir=str(tmp_path / "alone")))
@@ -160,7 +160,7 @@ def test_a_resumed_run_drops_the_episodes_in_flight(tmp_path):
     `Run.resume_state`) restarts those episodes, so its memory starts without them.  Kept, they were spliced
     onto the new collector's episodes of the same trajectory ids (a 40,000-episode vorticity stack stopped with
     "an episode grew past max_episode_steps=400" after its third resume)."""
-    cfg = SwimmerConfig(sensors="velocity", seed=2, episodes=50, out_dir=str(tmp_path), **TINY)
+    cfg = VRACERConfig(sensors="velocity", seed=2, episodes=50, out_dir=str(tmp_path), **TINY)
     train(cfg)
     saved = load_checkpoint(tmp_path / cfg.run_name / "checkpoint.pt", kind="training")
     assert len(saved["learner"]["buffer"]["_writer"]["staging"]) > 0  # the checkpoint has episodes in flight
@@ -259,7 +259,7 @@ def test_stacked_core_is_the_single_loss_to_rounding():
 
 
 def test_check_stackable_says_what_differs(tmp_path):
-    base = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), **TINY)
+    base = VRACERConfig(sensors="velocity", out_dir=str(tmp_path), **TINY)
     check_stackable([base, dataclasses.replace(base, seed=1, episodes=7)])
     with pytest.raises(ValueError, match="lr"):
         check_stackable([base, dataclasses.replace(base, seed=1, lr=3e-4)])
@@ -279,7 +279,7 @@ def test_compiled_stacked_runs_match_compiled_separate_runs(tmp_path):
     """With the default `compile=True` the stacked and single kernels are compiled differently (fused, reordered
     float ops), so the runs agree to floating-point noise, not bit for bit: same episodes and steps, returns and
     weights within the tolerance measured on this budget (max |Δ| of the weights ~1e-6 after ~2.5k steps)."""
-    configs = [SwimmerConfig(sensors="velocity", seed=s, episodes=120, **{**TINY, "compile": True}) for s in (0, 1)]
+    configs = [VRACERConfig(sensors="velocity", seed=s, episodes=120, **{**TINY, "compile": True}) for s in (0, 1)]
     single, stacked, _ = run_both(tmp_path, configs)
     for cfg in configs:
         a = load_checkpoint(single / cfg.run_name / "checkpoint.pt")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from envs.navigation import CylinderNavigationEnv, task_preset
+from envs.navigation import NavigationEnv, task_preset
 from navrl.experiment.evaluation import evaluate
 from navrl.experiment.policies import naive_policy
 from navrl.studies.sensitivity import Variant, naive_sensitivity, sensitivity_variants
@@ -20,12 +20,12 @@ def test_variants_cover_the_issue_table():
     assert radii == {round(1 / 12, 6), round(1 / 6, 6), 0.25}
     assert {r.task.max_steps for r in rows} == {100, 200, 400}
     assert {r.task.arrival for r in rows} == {"step_end", "segment"}
-    bounds = CylinderNavigationEnv(1, sensors="flow_blind").flow.bounds
+    bounds = NavigationEnv(1, sensors="flow_blind").flow.bounds
     assert any(tuple(r.task.area) == tuple(round(v, 6) for v in bounds) for r in rows)
 
 
 def _successes(task) -> torch.Tensor:
-    env = CylinderNavigationEnv(300, sensors="flow_blind", config=task, compile_flow=False)
+    env = NavigationEnv(300, sensors="flow_blind", config=task, compile_flow=False)
     return evaluate(env, naive_policy(), 600, seed=11, keep_trajectories=0).success
 
 

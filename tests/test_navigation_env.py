@@ -15,8 +15,8 @@ from envs.navigation import (
     EXIT,
     NONE,
     TIMEOUT,
-    CylinderNavigationEnv,
     FlowProbe,
+    NavigationEnv,
     RelativePosition,
     Sensor,
     register_sensor_set,
@@ -60,13 +60,13 @@ def act(env, td, heading):
 
 @pytest.mark.parametrize("sensors", ["flow_blind", "vorticity", "velocity", "velocity_vorticity", "velocity_gradient"])
 def test_specs_hold_for_every_sensor_set(sensors):
-    env = CylinderNavigationEnv(3, sensors=sensors, seed=0)
+    env = NavigationEnv(3, sensors=sensors, seed=0)
     check_env_specs(env)
     assert env.observation_spec["observation"].shape[-1] == len(env.observation_labels)
 
 
 def test_one_euler_step_matches_the_formula():
-    env = CylinderNavigationEnv(2, sensors="velocity", flow=linear_flow())
+    env = NavigationEnv(2, sensors="velocity", flow=linear_flow())
     start = torch.tensor([[4.0, -2.0], [6.5, -1.0]])
     td = fixed_reset(env, start, [[5.0, 2.0], [5.0, 2.0]])
     theta = torch.tensor([0.7, -2.1])
@@ -83,7 +83,7 @@ def test_one_euler_step_matches_the_formula():
 
 
 def test_return_of_a_successful_episode_is_minus_trip_time_plus_constants():
-    env = CylinderNavigationEnv(1, sensors="flow_blind", flow=still_flow())
+    env = NavigationEnv(1, sensors="flow_blind", flow=still_flow())
     start, target = torch.tensor([4.0, -1.0]), torch.tensor([4.0 + 3.0, -1.0 + 4.0])  # 5 D away
     td = fixed_reset(env, start, target)
     total, steps = 0.0, 0
@@ -102,7 +102,7 @@ def test_return_of_a_successful_episode_is_minus_trip_time_plus_constants():
 
 
 def test_literal_reward_differs_by_the_final_distance():
-    env = CylinderNavigationEnv(1, sensors="flow_blind", flow=still_flow(), exact_total_reward=False)
+    env = NavigationEnv(1, sensors="flow_blind", flow=still_flow(), exact_total_reward=False)
     td = fixed_reset(env, [4.0, -1.0], [4.0, -1.0 + 0.24 * 3 + 0.05])  # lands 0.05 short after 3 steps
     total = 0.0
     for _ in range(3):
@@ -113,7 +113,7 @@ def test_literal_reward_differs_by_the_final_distance():
 
 
 def test_each_way_an_episode_ends_sets_the_right_flags():
-    env = CylinderNavigationEnv(4, sensors="flow_blind", flow=still_flow(), max_steps=5)
+    env = NavigationEnv(4, sensors="flow_blind", flow=still_flow(), max_steps=5)
     start = [[5.0, 0.0], [13.9, 3.0], [1.0, 0.0], [5.0, -2.0]]
     target = [[5.0, 0.24], [5.0, 2.0], [5.0, 2.0], [9.0, -2.0]]
     headings = [math.pi / 2, 0.0, math.pi, math.pi]  # reach, exit right, hit the cylinder, swim away for 5 steps
@@ -133,7 +133,7 @@ def test_each_way_an_episode_ends_sets_the_right_flags():
 
 
 def test_terminated_and_truncated_flags_at_the_final_step():
-    env = CylinderNavigationEnv(2, sensors="flow_blind", flow=still_flow(), max_steps=3)
+    env = NavigationEnv(2, sensors="flow_blind", flow=still_flow(), max_steps=3)
     td = fixed_reset(env, [[13.9, 3.0], [5.0, -2.0]], [[5.0, 2.0], [9.0, -2.0]])
     first = act(env, td, [0.0, math.pi])["next"]
     assert first["terminated"].flatten().tolist() == [True, False]
@@ -144,7 +144,7 @@ def test_terminated_and_truncated_flags_at_the_final_step():
 
 
 def test_partial_reset_leaves_running_swimmers_untouched():
-    env = CylinderNavigationEnv(6, sensors="vorticity", seed=1)
+    env = NavigationEnv(6, sensors="vorticity", seed=1)
     td = env.reset()
     for _ in range(3):
         td = act(env, td, torch.full((6,), 1.3))["next"]
@@ -160,7 +160,7 @@ def test_partial_reset_leaves_running_swimmers_untouched():
 
 
 def test_collector_style_auto_reset_restarts_only_finished_rows():
-    env = CylinderNavigationEnv(64, sensors="velocity", seed=2)
+    env = NavigationEnv(64, sensors="velocity", seed=2)
     td = env.reset()
     policy_heading = torch.full((64, 1), math.pi / 2)
     seen_done = 0
@@ -176,7 +176,7 @@ def test_collector_style_auto_reset_restarts_only_finished_rows():
 
 def test_auto_reset_keeps_the_final_step_of_finished_episodes_intact():
     """The reset of finished rows must not rewrite the tensors of the step that ended them (a collector holds it)."""
-    env = CylinderNavigationEnv(128, sensors="velocity", seed=5, max_steps=30)
+    env = NavigationEnv(128, sensors="velocity", seed=5, max_steps=30)
     td = env.reset()
     ended = 0
     for _ in range(80):
@@ -200,7 +200,7 @@ def test_auto_reset_keeps_the_final_step_of_finished_episodes_intact():
 
 
 def _rollout(seed, noise=None):
-    env = CylinderNavigationEnv(16, sensors="velocity", sensor_noise=noise, seed=seed)
+    env = NavigationEnv(16, sensors="velocity", sensor_noise=noise, seed=seed)
     td = env.reset()
     obs = []
     for _ in range(30):
@@ -218,7 +218,7 @@ def test_identical_seeds_give_identical_rollouts():
 
 
 def test_sensor_noise_perturbs_flow_sensors_only():
-    env = CylinderNavigationEnv(256, sensors="velocity", sensor_noise=0.05, seed=0)
+    env = NavigationEnv(256, sensors="velocity", sensor_noise=0.05, seed=0)
     td = env.reset()
     exact = torch.cat([td["target"] - td["position"], env.swimmers.samples[:, :2]], dim=-1)
     diff = td["observation"] - exact
@@ -237,7 +237,7 @@ def test_sensor_noise_perturbs_flow_sensors_only():
     ],
 )
 def test_bad_actions_raise_and_leave_the_state_alone(bad, err):
-    env = CylinderNavigationEnv(3, sensors="velocity", seed=0)
+    env = NavigationEnv(3, sensors="velocity", seed=0)
     td = env.reset()
     before = env.swimmers.state_dict()
     td.set("action", bad) if bad.shape[0] == 3 else None
@@ -252,7 +252,7 @@ def test_bad_actions_raise_and_leave_the_state_alone(bad, err):
 
 
 def test_vorticity_sensor_reads_current_and_previous_values():
-    env = CylinderNavigationEnv(5, sensors="vorticity", seed=3)
+    env = NavigationEnv(5, sensors="vorticity", seed=3)
     td = env.reset()
     s = env.swimmers
     flow = env.flow
@@ -274,18 +274,18 @@ def test_a_user_sensor_set_plugs_in_without_editing_the_env():
 
     register_sensor_set("test_speed", [RelativePosition(), Speed()], overwrite=True)
     assert "test_speed" in sensor_set_names()
-    env = CylinderNavigationEnv(4, sensors="test_speed", flow=linear_flow(), seed=0)
+    env = NavigationEnv(4, sensors="test_speed", flow=linear_flow(), seed=0)
     td = env.reset()
     x, y = td["position"][:, 0], td["position"][:, 1]
     torch.testing.assert_close(td["observation"][:, 2], torch.hypot(0.3 + 0.02 * x, -0.1 + 0.01 * y))
-    env2 = CylinderNavigationEnv(2, sensors=[RelativePosition(), FlowProbe(("omega",))], flow=linear_flow(w=0.7))
+    env2 = NavigationEnv(2, sensors=[RelativePosition(), FlowProbe(("omega",))], flow=linear_flow(w=0.7))
     assert torch.allclose(env2.reset()["observation"][:, 2], torch.tensor(0.7))
     with pytest.raises(ValueError, match="unknown sensor set"):
-        CylinderNavigationEnv(2, sensors="no_such_set")
+        NavigationEnv(2, sensors="no_such_set")
 
 
 def test_random_episodes_follow_the_task():
-    env = CylinderNavigationEnv(20000, sensors="flow_blind", seed=4)
+    env = NavigationEnv(20000, sensors="flow_blind", seed=4)
     td = env.reset()
     start, target, t0 = td["position"], td["target"], td["time"].flatten()
     assert ((start - torch.tensor([5.0, -2.05])).norm(dim=-1) <= 2.0 + 1e-6).all()

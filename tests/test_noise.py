@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from envs.navigation import CylinderNavigationEnv
+from envs.navigation import NavigationEnv
 from envs.navigation.flows import channel_scales
 from envs.navigation.sensors import FlowProbe, RelativePosition, scaled_noise
 from navrl.experiment.export import export_policy
@@ -14,7 +14,7 @@ from navrl.vracer.networks import make_actor_critic
 
 
 def test_relative_noise_has_each_channels_std_and_leaves_the_position_exact():
-    env = CylinderNavigationEnv(4096, sensors="velocity_vorticity", task="published", relative_noise=0.2, seed=0)
+    env = NavigationEnv(4096, sensors="velocity_vorticity", task="published", relative_noise=0.2, seed=0)
     scales = channel_scales(env.flow, env.config.area)
     assert scales["u"] == scales["v"] == 1.0 and 0.3 < scales["omega"] < 3.0  # U∞; RMS ω over the task's area
     # the RMS over the area's stored nodes, recomputed independently
@@ -29,7 +29,7 @@ def test_relative_noise_has_each_channels_std_and_leaves_the_position_exact():
     for col, c in ((2, "u"), (3, "v"), (4, "omega")):
         assert diff[:, col].std().item() == pytest.approx(0.2 * scales[c], rel=0.06)
     with pytest.raises(ValueError, match="not both"):
-        CylinderNavigationEnv(2, sensors="velocity", sensor_noise=0.1, relative_noise=0.1)
+        NavigationEnv(2, sensors="velocity", sensor_noise=0.1, relative_noise=0.1)
 
 
 def test_scaled_noise_rules():
@@ -53,7 +53,7 @@ def test_noise_sweep_same_episodes_every_level(tmp_path):
     paths = []
     for sensors, obs_dim in (("velocity", 4), ("flow_blind", 2)):
         ac = make_actor_critic(obs_dim, 1)
-        env = CylinderNavigationEnv(1, sensors=sensors, task="published")
+        env = NavigationEnv(1, sensors=sensors, task="published")
         paths.append(export_policy(tmp_path / f"{sensors}_seed3.pt", ac.net, {},
                                    sensors, env.config))
     rows = noise_sweep(paths, (0.0, 0.5), episodes=64, progress=False)
@@ -68,7 +68,7 @@ def test_noise_sweep_same_episodes_every_level(tmp_path):
 
 def test_the_sweep_reads_its_cache_back(tmp_path):
     torch.manual_seed(0)
-    env = CylinderNavigationEnv(1, sensors="velocity", task="published")
+    env = NavigationEnv(1, sensors="velocity", task="published")
     path = export_policy(tmp_path / "velocity_seed0.pt", make_actor_critic(4, 1).net, {}, "velocity", env.config)
     first = noise_sweep([path], (0.0, 0.1), episodes=32, progress=False, cache=tmp_path / "cache")
     assert len(list((tmp_path / "cache").glob("*.json"))) == 2
@@ -82,10 +82,10 @@ def test_the_sweep_reads_its_cache_back(tmp_path):
 def test_training_with_noise_builds_noisy_collection_envs():
     import dataclasses
 
-    from navrl.experiment.config import SwimmerConfig, parse_args, task_of
+    from navrl.experiment.config import VRACERConfig, parse_args, task_of
     from navrl.experiment.factories import make_env
 
-    cfg = parse_args(SwimmerConfig(), ["--sensor-noise", "0.1", "--task", "published", "--sensors", "vorticity"])
+    cfg = parse_args(VRACERConfig(), ["--sensor-noise", "0.1", "--task", "published", "--sensors", "vorticity"])
     assert cfg.sensor_noise == 0.1 and task_of(cfg).success_radius == pytest.approx(1 / 6)
     env = make_env(cfg.sensors, 4, 0, task=task_of(cfg), sensor_noise=cfg.sensor_noise)
     rms = channel_scales(env.base_env.flow, env.base_env.config.area)["omega"]
@@ -101,7 +101,7 @@ def test_a_noise_trained_swimmer_is_kept_apart_from_an_exact_trained_one(tmp_pat
     from navrl.studies.noise import trained_noise
 
     torch.manual_seed(0)
-    env = CylinderNavigationEnv(1, sensors="velocity", task="published")
+    env = NavigationEnv(1, sensors="velocity", task="published")
     net = make_actor_critic(4, 1).net
     exact = export_policy(tmp_path / "exact" / "velocity_seed0.pt", net, {}, "velocity", env.config)
     noisy = export_policy(tmp_path / "noisy" / "velocity_seed0.pt", net, {}, "velocity", env.config,
@@ -131,11 +131,11 @@ def test_a_noise_trained_swimmer_is_kept_apart_from_an_exact_trained_one(tmp_pat
 
 def test_a_run_trained_with_noise_records_it_in_its_policy_and_checkpoint(tmp_path):
     from navrl.experiment.checkpoint import load_checkpoint
-    from navrl.experiment.config import SwimmerConfig
+    from navrl.experiment.config import VRACERConfig
     from navrl.experiment.single_run import train
     from navrl.studies.noise import trained_noise
 
-    cfg = SwimmerConfig(sensors="velocity", task="published", sensor_noise=0.1, out_dir=str(tmp_path), episodes=24,
+    cfg = VRACERConfig(sensors="velocity", task="published", sensor_noise=0.1, out_dir=str(tmp_path), episodes=24,
                         workers=0, envs_per_worker=8, frames_per_batch=64, warmup_frames=128, batch_size=32,
                         memory_size=1024, eval_every=1000, eval_episodes=8, final_eval_episodes=8,
                         checkpoint_every=1000, compile=False, progress=False)

@@ -1,7 +1,7 @@
 """The planner's Euler rollout and the environment are one set of dynamics.
 
 Given the same start, target, start time, flow and heading sequence, `navrl.planning.euler_rollout` in float32
-and `CylinderNavigationEnv` agree bit for bit: positions after every step, step counts and outcomes. Exact, not
+and `NavigationEnv` agree bit for bit: positions after every step, step counts and outcomes. Exact, not
 to a tolerance, because both call the same functions (`envs.navigation.dynamics`: `euler_step`, `judge_step`,
 `flow_time`) on the same float32 numbers, and the planner reads the env's own `FlowField` at the same points and
 times (the env's cached sample at X_n is the sample the planner takes at X_n). The planner's float64 path (its
@@ -17,7 +17,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from envs.navigation import COLLISION, EXIT, NONE, TIMEOUT, CylinderNavigationEnv, task_preset
+from envs.navigation import COLLISION, EXIT, NONE, TIMEOUT, NavigationEnv, task_preset
 from envs.navigation.dynamics import Outcome
 from navrl.planning import HIT_OBSTACLE, LEFT_AREA, RUNNING, SUCCESS, euler_rollout
 from navrl.planning.wake import START_DISK, TARGET_DISK, draw_disk, sample_episodes, start_disk_of
@@ -29,10 +29,10 @@ B = 48  # 16 aiming at the target, 16 random headings, 8 swimming into the cylin
 
 @pytest.fixture(scope="module")
 def flow():
-    return CylinderNavigationEnv(1, sensors="velocity").flow  # the shipped wake: missing is a packaging failure
+    return NavigationEnv(1, sensors="velocity").flow  # the shipped wake: missing is a packaging failure
 
 
-def env_rollout(env: CylinderNavigationEnv, start, target, t0, seed: int):
+def env_rollout(env: NavigationEnv, start, target, t0, seed: int):
     """Step the env to the end of every episode; the headings it was given and its positions after every step."""
     td = env.reset(TensorDict({"start": start, "target": target, "start_time": t0.unsqueeze(-1)}, batch_size=[B]))
     s = env.swimmers
@@ -57,7 +57,7 @@ def env_rollout(env: CylinderNavigationEnv, start, target, t0, seed: int):
 @pytest.mark.parametrize("task, arrival", [("letter", "step_end"), ("published", "segment")])
 def test_planner_rollout_and_env_agree_bit_for_bit(flow, task, arrival):
     config = task_preset(task, arrival=arrival, max_steps=150)
-    env = CylinderNavigationEnv(B, sensors="velocity", flow=flow, config=config, seed=7)
+    env = NavigationEnv(B, sensors="velocity", flow=flow, config=config, seed=7)
     env.reset()  # the env's own draws for the first 32 rows
     s = env.swimmers
     start, target, t0 = s.start.clone(), s.target.clone(), s.t0.clone()
@@ -87,7 +87,7 @@ def test_planner_rollout_and_env_agree_bit_for_bit(flow, task, arrival):
 
 def test_planner_and_env_draw_disks_alike():
     """The planner's episode starts are the env's own draws (float32, widened), for the same generator state."""
-    env = CylinderNavigationEnv(20, sensors="flow_blind", seed=3)
+    env = NavigationEnv(20, sensors="flow_blind", seed=3)
     env.reset()
     g = torch.Generator().manual_seed(3)
     assert torch.equal(draw_disk(START_DISK, 20, g).float(), env.swimmers.start)

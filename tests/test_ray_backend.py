@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from navrl.backends.ray_collectors import CollectorWorkerError, WorkerTag
 from navrl.backends.ray_runtime import RAY_INSTALL_HINT, RayRuntime
 from navrl.experiment.checkpoint import load_checkpoint
-from navrl.experiment.config import SwimmerConfig, parse_args, task_of
+from navrl.experiment.config import VRACERConfig, parse_args, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.run import RunStopped
 from navrl.experiment.single_run import train
@@ -79,8 +79,8 @@ def _kill_after_checkpoint(ckpt: Path, actor_name: str, min_episodes: int, out: 
 def test_missing_ray_says_how_to_install_it(tmp_path):
     """With Ray not importable, --backend ray fails before writing anything, naming the install command."""
     code = ("import sys; sys.modules['ray'] = None\n"  # makes `import ray` raise ImportError, as without the extra
-            "from navrl.experiment.config import SwimmerConfig\nfrom navrl.experiment.single_run import train\n"
-            f"train(SwimmerConfig(backend='ray', out_dir={str(tmp_path)!r}, episodes=1))")
+            "from navrl.experiment.config import VRACERConfig\nfrom navrl.experiment.single_run import train\n"
+            f"train(VRACERConfig(backend='ray', out_dir={str(tmp_path)!r}, episodes=1))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert res.returncode != 0
     assert "ImportError" in res.stderr and RAY_INSTALL_HINT in res.stderr and "optional extra" in res.stderr
@@ -88,11 +88,11 @@ def test_missing_ray_says_how_to_install_it(tmp_path):
 
 
 def test_backend_flags():
-    cfg = parse_args(SwimmerConfig(), ["--backend", "ray", "--ray-address", "auto", "--max-restarts", "0"])
+    cfg = parse_args(VRACERConfig(), ["--backend", "ray", "--ray-address", "auto", "--max-restarts", "0"])
     assert (cfg.backend, cfg.ray_address, cfg.max_restarts) == ("ray", "auto", 0)
-    assert (SwimmerConfig().backend, SwimmerConfig().ray_address) == ("local", "")
+    assert (VRACERConfig().backend, VRACERConfig().ray_address) == ("local", "")
     with pytest.raises(SystemExit):
-        parse_args(SwimmerConfig(), ["--backend", "mpi"])
+        parse_args(VRACERConfig(), ["--backend", "mpi"])
 
 
 def test_worker_tags_make_trajectory_ids_unique():
@@ -110,7 +110,7 @@ def test_worker_tags_make_trajectory_ids_unique():
 
 
 def test_sweep_rejects_clashing_or_existing_runs(tmp_path):
-    a = SwimmerConfig(out_dir=str(tmp_path), seed=1)
+    a = VRACERConfig(out_dir=str(tmp_path), seed=1)
     with pytest.raises(ValueError, match="distinct names"):
         run_on_ray([a, dataclasses.replace(a)])
     with pytest.raises(ValueError, match="local backend"):
@@ -128,7 +128,7 @@ def test_killed_worker_is_restarted_and_training_goes_on(tmp_path, caplog):
     the run reaches its episode budget, and Ray is stopped afterwards (if this run started it)."""
     ray = pytest.importorskip("ray")
     had_ray = ray.is_initialized()
-    cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), name="restart", episodes=200, backend="ray",
+    cfg = VRACERConfig(sensors="velocity", out_dir=str(tmp_path), name="restart", episodes=200, backend="ray",
                         max_restarts=3, **TINY)
     kill = {}
     thread = _kill_after_checkpoint(tmp_path / "restart" / "checkpoint.pt", "navrl/restart/g0/w0", 40, kill)
@@ -148,7 +148,7 @@ def test_killed_worker_is_restarted_and_training_goes_on(tmp_path, caplog):
 def test_two_workers_fill_the_buffer_and_receive_weights(local_ray):
     """Train with 2 Ray workers: every stored episode is one worker's trajectory, both workers' reach the memory,
     and each batch after a weight push was acted with the pushed weights (recomputed here from its observations)."""
-    cfg = SwimmerConfig(sensors="velocity", lr=1e-3, name="weights", backend="ray", **TINY)
+    cfg = VRACERConfig(sensors="velocity", lr=1e-3, name="weights", backend="ray", **TINY)
     ac, trainer = make_learner(dataclasses.replace(cfg, memory_size=10**5, batch_size=64, frames_per_gradient_step=4,
                                                    compile=False), task_of(cfg))
     buffer = trainer.buffer
@@ -206,7 +206,7 @@ def test_two_workers_fill_the_buffer_and_receive_weights(local_ray):
 def test_killed_worker_without_restarts_stops_with_checkpoint_intact(tmp_path, local_ray):
     """max_restarts=0 (synchronous collection): a killed worker stops the run with an error naming it; the last
     checkpoint is intact and the run resumes from it (here on the local backend)."""
-    cfg = SwimmerConfig(sensors="flow_blind", out_dir=str(tmp_path), name="fatal", episodes=400, backend="ray",
+    cfg = VRACERConfig(sensors="flow_blind", out_dir=str(tmp_path), name="fatal", episodes=400, backend="ray",
                         max_restarts=0, sync_collector=True, **TINY)
     ckpt = tmp_path / "fatal" / "checkpoint.pt"
     kill = {}
@@ -226,7 +226,7 @@ def test_killed_worker_without_restarts_stops_with_checkpoint_intact(tmp_path, l
 
 @pytest.mark.ray
 def test_sweep_runs_one_task_per_run(tmp_path, local_ray):
-    base = SwimmerConfig(sensors="flow_blind", out_dir=str(tmp_path), episodes=40, workers=0, envs_per_worker=16,
+    base = VRACERConfig(sensors="flow_blind", out_dir=str(tmp_path), episodes=40, workers=0, envs_per_worker=16,
                          frames_per_batch=128, warmup_frames=400, batch_size=32, memory_size=4096, eval_every=10**6,
                          final_eval_episodes=16, checkpoint_every=20, compile=False)
     configs = [dataclasses.replace(base, seed=1), dataclasses.replace(base, sensors="velocity", seed=2)]

@@ -14,7 +14,7 @@ import torch
 from test_ray_backend import TINY  # tests/ is on sys.path (pytest prepends it)
 
 from navrl.backends.ray_collectors import CollectorWorkerError
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import VRACERConfig
 from navrl.experiment.run import RunStopped
 from navrl.experiment.single_run import train
 
@@ -29,7 +29,7 @@ def test_a_worker_that_joins_the_weight_sync_late_still_joins(tmp_path, monkeypa
 
     assert not ray.is_initialized(), "this test needs the run to start its own Ray instance"
     monkeypatch.setattr(ray_collectors, "JOIN_DELAY", 70.0)
-    cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), name="late", episodes=60, backend="ray",
+    cfg = VRACERConfig(sensors="velocity", out_dir=str(tmp_path), name="late", episodes=60, backend="ray",
                         **{**TINY, "workers": 1})
     assert cfg.ray_connect_timeout == ray_collectors.DEFAULT_CONNECT_TIMEOUT > 70
     started = time.monotonic()
@@ -46,7 +46,7 @@ def test_a_worker_later_than_the_limit_stops_the_run_with_one_line(tmp_path, mon
     import navrl.backends.ray_collectors as ray_collectors
 
     monkeypatch.setattr(ray_collectors, "JOIN_DELAY", 30.0)
-    cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), name="too_late", episodes=60, backend="ray",
+    cfg = VRACERConfig(sensors="velocity", out_dir=str(tmp_path), name="too_late", episodes=60, backend="ray",
                         ray_connect_timeout=8.0, **{**TINY, "workers": 1})
     with pytest.raises(RunStopped) as info:
         train(cfg)

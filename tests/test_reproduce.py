@@ -116,14 +116,14 @@ def test_options():
     args = reproduce.parse_args(["--quick"])
     assert args.seeds == 2 and args.overrides["warmup_frames"] == reproduce.QUICK["set"]["warmup_frames"]
     args = reproduce.parse_args(["--seeds", "3", "--set", "lr=3e-4", "compile=false", "hidden=64,64"])
-    assert args.seeds == 3 and args.episodes == reproduce.SwimmerConfig().episodes
+    assert args.seeds == 3 and args.episodes == reproduce.VRACERConfig().episodes
     assert args.overrides == {"lr": 3e-4, "compile": False, "hidden": (64, 64)}
     configs = study.study_configs(args)
     assert [c.seed for c in configs["velocity"]] == [0, 1, 2] and all(c.workers == 0 for c in configs["vorticity"])
     with pytest.raises(SystemExit):
         reproduce.parse_args(["--set", "no_such_field=1"])
-    assert reproduce.parse_args(["--paper"]).overrides == reproduce.PAPER
-    assert reproduce.parse_args(["--paper", "--set", "lr=2e-4"]).overrides["lr"] == 2e-4
+    assert reproduce.parse_args(["--letter-vracer"]).overrides == reproduce.LETTER_VRACER
+    assert reproduce.parse_args(["--letter-vracer", "--set", "lr=2e-4"]).overrides["lr"] == 2e-4
     assert args.task == "letter" and all(c.task == "letter" for c in configs["velocity"])
     published = study.study_configs(reproduce.parse_args(["--task", "published"]))
     assert {c.task for cfgs in published.values() for c in cfgs} == {"published"}

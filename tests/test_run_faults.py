@@ -19,7 +19,7 @@ import torch
 
 from navrl.experiment import checkpoint as checkpoint_module
 from navrl.experiment.checkpoint import load_checkpoint
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import VRACERConfig
 from navrl.experiment.export import tensorboard_scalars
 from navrl.experiment.run import CheckpointWriteError, Run, RunDirectoryInUse, RunStopped
 from navrl.experiment.single_run import train
@@ -37,9 +37,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 def _launch(tmp_path: Path, name: str, **overrides) -> subprocess.Popen:
     """`train` in a child process (its own process group is not needed: the test signals PIDs)."""
     cfg = {**TINY, "out_dir": str(tmp_path), "name": name, **overrides}
-    code = ("import sys\nfrom navrl.experiment.config import SwimmerConfig\n"
+    code = ("import sys\nfrom navrl.experiment.config import VRACERConfig\n"
             "from navrl.experiment.single_run import main\n"
-            f"sys.exit(main(SwimmerConfig(**{cfg!r}), argv=[]))")
+            f"sys.exit(main(VRACERConfig(**{cfg!r}), argv=[]))")
     return subprocess.Popen([sys.executable, "-c", code], env=ENV, cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
 
@@ -164,7 +164,7 @@ def test_a_non_finite_step_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_
 
     monkeypatch.setattr(Run, "save", save)
     _poison_after(monkeypatch, good_samples=1500)
-    cfg = SwimmerConfig(**{**TINY, "out_dir": str(tmp_path), "name": "nan", "workers": 0, "episodes": 10**6})
+    cfg = VRACERConfig(**{**TINY, "out_dir": str(tmp_path), "name": "nan", "workers": 0, "episodes": 10**6})
     with pytest.raises(RunStopped, match=r"non-finite loss at gradient step 1,500") as info:
         train(cfg)
     assert "--resume" in str(info.value) and saved, "a checkpoint was written before the poisoned step"
@@ -177,7 +177,7 @@ def test_a_non_finite_step_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_
 
 def test_skip_mode_drops_the_poisoned_minibatches_and_counts_them(tmp_path, monkeypatch):
     poisoned = _poison_after(monkeypatch, good_samples=300, times=7)
-    cfg = SwimmerConfig(**{**TINY, "out_dir": str(tmp_path), "name": "skip", "workers": 0, "episodes": 150,
+    cfg = VRACERConfig(**{**TINY, "out_dir": str(tmp_path), "name": "skip", "workers": 0, "episodes": 150,
                            "on_nonfinite": "skip"})
     summary = train(cfg)
     assert poisoned[0] == 7 and summary["skipped_steps"] == 7
@@ -189,7 +189,7 @@ def test_two_trainers_on_one_directory_and_a_resume_after_sigkill(tmp_path):
     proc = _launch(tmp_path, "d", workers=0, episodes=10**6)
     ckpt = tmp_path / "d" / "checkpoint.pt"
     _wait_for(lambda: _episodes_saved(ckpt) >= 50, proc)
-    second = SwimmerConfig(**{**TINY, "out_dir": str(tmp_path), "name": "d", "workers": 0, "episodes": 150})
+    second = VRACERConfig(**{**TINY, "out_dir": str(tmp_path), "name": "d", "workers": 0, "episodes": 150})
     for cfg in (second, dataclasses.replace(second, resume=True)):
         with pytest.raises(RunDirectoryInUse, match=rf"in use by another training process \(pid {proc.pid}\)"):
             train(cfg)
@@ -212,7 +212,7 @@ def test_a_failing_checkpoint_write_leaves_the_previous_one(tmp_path, monkeypatc
         return real_save(obj, f, *args, **kwargs)
 
     monkeypatch.setattr(checkpoint_module.torch, "save", failing_save)
-    cfg = SwimmerConfig(**{**TINY, "out_dir": str(tmp_path), "name": "disk", "workers": 0, "episodes": 10**6})
+    cfg = VRACERConfig(**{**TINY, "out_dir": str(tmp_path), "name": "disk", "workers": 0, "episodes": 10**6})
     with pytest.raises(CheckpointWriteError, match=r"No space left on device.*previous checkpoint \(\d[\d,]* "
                                                    r"episodes\) is intact") as info:
         train(cfg)

@@ -9,15 +9,15 @@ import pytest
 import torch
 
 from navrl.experiment.checkpoint import load_checkpoint
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import VRACERConfig
 from navrl.experiment.factories import observation_dim
 from navrl.experiment.schedule import estimated_steps, plan_processes, stack_cost, train_in_processes
 
 SWIMMERS = ("flow_blind", "vorticity", "velocity")
 
 
-def study(seeds: int = 5, **overrides) -> list[SwimmerConfig]:
-    return [dataclasses.replace(SwimmerConfig(), sensors=s, seed=k, workers=0, **overrides)
+def study(seeds: int = 5, **overrides) -> list[VRACERConfig]:
+    return [dataclasses.replace(VRACERConfig(), sensors=s, seed=k, workers=0, **overrides)
             for s in SWIMMERS for k in range(seeds)]
 
 

@@ -12,13 +12,13 @@ from tensordict import TensorDict
 import envs  # noqa: F401  (registers navrl/CylinderWake-v0)
 from envs.navigation import (
     TASKS,
-    CylinderNavigationEnv,
     NavigationConfig,
+    NavigationEnv,
     task_name,
     task_preset,
     task_record,
 )
-from navrl.experiment.config import SwimmerConfig, parse_args
+from navrl.experiment.config import VRACERConfig, parse_args
 from navrl.experiment.export import env_for, export_policy, load_policy, task_config
 from navrl.experiment.run import check_resumed_task
 from navrl.vracer.networks import make_actor_critic
@@ -42,20 +42,20 @@ def test_presets_and_names():
     with pytest.raises(ValueError, match="arrival"):
         NavigationConfig(arrival="midpoint")
     with pytest.raises(ValueError, match="not both"):
-        CylinderNavigationEnv(2, config=NavigationConfig(), task="published")
+        NavigationEnv(2, config=NavigationConfig(), task="published")
 
 
 def test_envs_take_the_task():
-    env = CylinderNavigationEnv(3, sensors="flow_blind", task="published")
+    env = NavigationEnv(3, sensors="flow_blind", task="published")
     assert env.config == TASKS["published"]
-    assert CylinderNavigationEnv(3, sensors="flow_blind").config == TASKS["letter"]
+    assert NavigationEnv(3, sensors="flow_blind").config == TASKS["letter"]
     genv = gym.make("navrl/CylinderWake-v0", sensors="velocity", task="published").unwrapped
     assert genv.config.success_radius == pytest.approx(1 / 6)
 
 
 def _one_step(config: NavigationConfig, start, target) -> tuple[bool, torch.Tensor]:
     """One Euler step from `start` with heading 0 (downstream) at t = 0: (arrived?, end position)."""
-    env = CylinderNavigationEnv(1, sensors="flow_blind", config=config, compile_flow=False)
+    env = NavigationEnv(1, sensors="flow_blind", config=config, compile_flow=False)
     td = env.reset(TensorDict({"start": torch.tensor([start]), "target": torch.tensor([target]),
                                "start_time": torch.zeros(1, 1)}, [1]))
     td["action"] = torch.zeros(1, 1)
@@ -85,7 +85,7 @@ def test_success_radius_is_what_the_env_judges():
         from navrl.experiment.evaluation import evaluate
         from navrl.experiment.policies import naive_policy
 
-        env = CylinderNavigationEnv(400, sensors="flow_blind", task=task)
+        env = NavigationEnv(400, sensors="flow_blind", task=task)
         return evaluate(env, naive_policy(), 400, seed=3).success
 
     letter, published = naive_success("letter"), naive_success("published")
@@ -100,10 +100,10 @@ def test_policy_files_and_configs_say_their_task(tmp_path):
     assert payload["task_name"] == "published" and task_config(payload) == TASKS["published"]
     assert env_for(payload, 2).config == TASKS["published"]  # the policy's own task unless another is named
     assert env_for(payload, 2, task="letter").config == TASKS["letter"]
-    cfg = parse_args(SwimmerConfig(), ["--task", "published"])
+    cfg = parse_args(VRACERConfig(), ["--task", "published"])
     assert cfg.task == "published"
     with pytest.raises(SystemExit):
-        parse_args(SwimmerConfig(), ["--task", "nature"])
+        parse_args(VRACERConfig(), ["--task", "nature"])
     with pytest.raises(ValueError, match="--task letter"):
         check_resumed_task({"config": {"task": "letter"}}, cfg, tmp_path / "checkpoint.pt")
-    check_resumed_task({"config": {}}, SwimmerConfig(), tmp_path / "checkpoint.pt")  # older checkpoints: letter
+    check_resumed_task({"config": {}}, VRACERConfig(), tmp_path / "checkpoint.pt")  # older checkpoints: letter

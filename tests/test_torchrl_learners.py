@@ -96,9 +96,9 @@ def test_trains_resumes_after_sigkill_exports_and_evaluates(tmp_path, algorithm)
     assert list((tmp_path / "opt").glob("*.json")), "compare_optimal wrote its JSON"
 
     # a checkpoint resumes only with its own learner
-    from navrl.experiment.config import SwimmerConfig
+    from navrl.experiment.config import VRACERConfig
     from navrl.experiment.single_run import train
 
     with pytest.raises(ResumeMismatch, match=f"trained by {algorithm}"):
-        train(SwimmerConfig(out_dir=str(tmp_path), name="r", sensors="velocity", task="published", resume=True,
+        train(VRACERConfig(out_dir=str(tmp_path), name="r", sensors="velocity", task="published", resume=True,
                             episodes=10_000, workers=0, progress=False, compile=False))

@@ -16,7 +16,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from navrl.experiment.checkpoint import load_checkpoint
-from navrl.experiment.config import SwimmerConfig, parse_args
+from navrl.experiment.config import VRACERConfig, parse_args
 from navrl.experiment.run import summary_text
 from navrl.experiment.single_run import train
 
@@ -33,7 +33,7 @@ def scalars(logdir: Path) -> dict[str, list[tuple[int, float]]]:
 
 
 def test_tiny_run_writes_logs_checkpoint_policy_and_summary(tmp_path):
-    cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), **TINY)
+    cfg = VRACERConfig(sensors="velocity", out_dir=str(tmp_path), **TINY)
     summary = train(cfg)
     run = tmp_path / cfg.run_name
     assert summary["episodes"] >= 120 and summary["gradient_steps"] > 0
@@ -74,19 +74,19 @@ def test_evaluate_cli_rejects_foreign_and_corrupted_files(tmp_path):
 
 
 def test_command_line_overrides_every_field():
-    cfg = parse_args(SwimmerConfig(sensors="vorticity"), ["--seed", "3", "--episodes", "50", "--no-compile",
+    cfg = parse_args(VRACERConfig(sensors="vorticity"), ["--seed", "3", "--episodes", "50", "--no-compile",
                                                             "--hidden", "64", "64", "--workers", "0"])
     assert (cfg.sensors, cfg.seed, cfg.episodes, cfg.compile, cfg.hidden, cfg.workers) == \
         ("vorticity", 3, 50, False, (64, 64), 0)
 
 
 def test_paper_flag_restores_the_letters_values_and_explicit_flags_win():
-    from navrl.experiment.config import PAPER
+    from navrl.experiment.config import LETTER_VRACER
 
-    cfg = parse_args(SwimmerConfig(lr=5e-4, memory_size=2**16, frames_per_gradient_step=2.0), ["--paper"])
-    assert all(getattr(cfg, k) == v for k, v in PAPER.items())
-    cfg = parse_args(SwimmerConfig(lr=5e-4), ["--paper", "--lr", "3e-4"])
-    assert cfg.lr == 3e-4 and cfg.memory_size == PAPER["memory_size"]
+    cfg = parse_args(VRACERConfig(lr=5e-4, memory_size=2**16, frames_per_gradient_step=2.0), ["--letter-vracer"])
+    assert all(getattr(cfg, k) == v for k, v in LETTER_VRACER.items())
+    cfg = parse_args(VRACERConfig(lr=5e-4), ["--letter-vracer", "--lr", "3e-4"])
+    assert cfg.lr == 3e-4 and cfg.memory_size == LETTER_VRACER["memory_size"]
 
 
 def test_sigkill_then_resume_continues_without_gaps(tmp_path):
@@ -120,7 +120,7 @@ def test_sigkill_then_resume_continues_without_gaps(tmp_path):
 
 
 def test_a_wall_clock_budget_stops_the_run_and_its_summary_says_so(tmp_path):
-    cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), **{**TINY, "episodes": 10**6, "max_minutes": 0.1})
+    cfg = VRACERConfig(sensors="velocity", out_dir=str(tmp_path), **{**TINY, "episodes": 10**6, "max_minutes": 0.1})
     summary = train(cfg)
     assert summary["stopped_by"] == "wall clock: 0.1 min" and 0 < summary["episodes"] < 10**6
     assert 6.0 <= summary["wall_seconds"] < 60.0
@@ -145,7 +145,7 @@ def test_stop_at_success_ends_the_run_after_the_evaluation_that_reaches_it(tmp_p
         return res
 
     monkeypatch.setattr(run_module, "evaluate", evaluate)
-    cfg = SwimmerConfig(sensors="velocity", out_dir=str(tmp_path), **{**TINY, "episodes": 10**6, "eval_every": 30,
+    cfg = VRACERConfig(sensors="velocity", out_dir=str(tmp_path), **{**TINY, "episodes": 10**6, "eval_every": 30,
                                                                       "stop_at_success": 0.95})
     summary = train(cfg)
     assert summary["stopped_by"].startswith("success: 100.0% at the evaluation of episode")

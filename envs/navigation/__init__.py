@@ -2,8 +2,8 @@
 
 from .config import ARRIVAL_RULES, TASKS, NavigationConfig, task_name, task_numbers, task_preset, task_record
 from .dynamics import COLLISION, EXIT, FAILURE_NAMES, NONE, SUCCESS, TIMEOUT, Outcome
-from .env import INFO_KEYS, CylinderNavigationEnv
-from .gym_env import CylinderWakeEnv
+from .env import INFO_KEYS, NavigationEnv
+from .gym_env import NavigationGymEnv
 from .sensors import FlowProbe, RelativePosition, Sensor, SensorReading, register_sensor_set, sensor_set_names
 from .swimmers import SwimmerBatch
 
@@ -15,7 +15,7 @@ __all__ = [
     "task_preset",
     "task_record",
     "COLLISION",
-    "CylinderWakeEnv",
+    "NavigationGymEnv",
     "EXIT",
     "FAILURE_NAMES",
     "INFO_KEYS",
@@ -23,7 +23,7 @@ __all__ = [
     "Outcome",
     "SUCCESS",
     "TIMEOUT",
-    "CylinderNavigationEnv",
+    "NavigationEnv",
     "FlowProbe",
     "NavigationConfig",
     "RelativePosition",

@@ -1,4 +1,4 @@
-"""`CylinderNavigationEnv`: the navigation task as a batched, TensorDict-native TorchRL environment."""
+"""`NavigationEnv`: the navigation task as a batched, TensorDict-native TorchRL environment."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def load_flow_for(
     return build_flow(config if config is not None else NavigationConfig(), channels, flow, device, compile)
 
 
-class CylinderNavigationEnv(EnvBase):
+class NavigationEnv(EnvBase):
     """n swimmers in the Re = 400 cylinder wake, stepped as one tensor operation (batch_size = [n]).
 
     Keys: "observation" (n, obs_dim) from the sensor set; "action" (n, 1) heading θ in radians; "reward" (n, 1);
@@ -91,10 +91,10 @@ class CylinderNavigationEnv(EnvBase):
         if seed is not None:
             self.set_seed(seed)
 
-    def resized(self, num_swimmers: int) -> CylinderNavigationEnv:
+    def resized(self, num_swimmers: int) -> NavigationEnv:
         """The same env (sensor set with its noise, the same flow object, task, device) with another batch size;
         its generator is unseeded (call `set_seed`)."""
-        env = CylinderNavigationEnv(num_swimmers, sensors=self.sensors, flow=self.flow, config=self.config,
+        env = NavigationEnv(num_swimmers, sensors=self.sensors, flow=self.flow, config=self.config,
                                     device=self.device)
         env.sensor_set = self.sensor_set
         return env
@@ -205,6 +205,6 @@ class CylinderNavigationEnv(EnvBase):
 
     def __repr__(self) -> str:
         return (
-            f"CylinderNavigationEnv(num_swimmers={self.batch_size[0]}, sensors={self.sensor_set} "
+            f"NavigationEnv(num_swimmers={self.batch_size[0]}, sensors={self.sensor_set} "
             f"{self.observation_labels}, device={self.device}, flow={self.flow!r})"
         )

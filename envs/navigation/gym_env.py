@@ -32,9 +32,9 @@ def _shared_flow(flow: str | None, channels: tuple[str, ...], config: Navigation
     return build_flow(config, channels, flow)
 
 
-class CylinderWakeEnv(gym.Env):
+class NavigationGymEnv(gym.Env):
     """A single swimmer crossing the task's flow: the Re = 400 cylinder wake by default, the double gyre with
-    ``task="double_gyre"`` (`navrl/DoubleGyre-v0`); see `CylinderNavigationEnv` for the task."""
+    ``task="double_gyre"`` (`navrl/DoubleGyre-v0`); see `NavigationEnv` for the task."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 

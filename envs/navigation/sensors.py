@@ -10,7 +10,7 @@ A sensor set is a list of sensors whose outputs are concatenated. Add your own w
             return uv.norm(dim=-1, keepdim=True)
 
     register_sensor_set("speed", [RelativePosition(), Speed()])
-    env = CylinderNavigationEnv(sensors="speed")        # or sensors=[RelativePosition(), Speed()]
+    env = NavigationEnv(sensors="speed")        # or sensors=[RelativePosition(), Speed()]
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ _SENSOR_SETS: dict[str, list[Sensor]] = {}
 
 
 def register_sensor_set(name: str, sensors: Sequence[Sensor], overwrite: bool = False) -> None:
-    """Make a sensor set available by name to `CylinderNavigationEnv(sensors=name)` and the gymnasium entry."""
+    """Make a sensor set available by name to `NavigationEnv(sensors=name)` and the gymnasium entry."""
     if name in _SENSOR_SETS and not overwrite:
         raise ValueError(f"sensor set '{name}' exists; pass overwrite=True to replace it")
     if not sensors:

@@ -1,7 +1,8 @@
-"""Every hyper-parameter of a training run (`SwimmerConfig`), the letter's values (`PAPER`) and the command line.
+"""Every hyper-parameter of a training run: what every learner shares (`RunConfig`), V-RACER's (`VRACERConfig`),
+the letter's V-RACER values (`LETTER_VRACER`) and the command line.
 
-`parse_args` turns the config into a command line where each field is a flag; `--paper` switches the four V-RACER
-values the defaults changed back to the letter's.
+`parse_args` turns a config into a command line where each field is a flag; `--letter-vracer` switches the four
+V-RACER values the defaults changed back to the letter's.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from typing import ClassVar
 
 from envs.navigation import TASKS, NavigationConfig, task_preset
 
-__all__ = ["EVAL_SEED", "PAPER", "RunConfig", "SwimmerConfig", "parse_args", "task_of"]
+__all__ = ["EVAL_SEED", "LETTER_VRACER", "RunConfig", "VRACERConfig", "parse_args", "task_of"]
 
 EVAL_SEED = 20_210_412  # distinct from every training seed; the same as recipes/evaluate.py
 
@@ -22,7 +23,7 @@ EVAL_SEED = 20_210_412  # distinct from every training seed; the same as recipes
 @dataclass
 class RunConfig:
     """What every training run needs whatever learns it: the swimmer and task, collection, evaluation, logging,
-    checkpoints and where it runs.  A learner's config adds its own hyper-parameters (`SwimmerConfig` for V-RACER,
+    checkpoints and where it runs.  A learner's config adds its own hyper-parameters (`VRACERConfig` for V-RACER,
     the SAC and PPO recipes' configs); `ALGORITHM` names the learner in checkpoints and exported policies."""
 
     ALGORITHM: ClassVar[str] = ""
@@ -93,26 +94,27 @@ class RunConfig:
 
 
 @dataclass
-class SwimmerConfig(RunConfig):
+class VRACERConfig(RunConfig):
     """A V-RACER + ReF-ER run: `RunConfig` plus every hyper-parameter of the learner (algorithm.md).
 
     Defaults: the letter's task and network, with four V-RACER values tuned so that a velocity swimmer trains in
-    about half an hour on two CPU cores (lr, N, N_min and F; see docs/training.md).  `--paper` restores
-    the letter's values (`PAPER`) for all four.
+    about half an hour on two CPU cores (lr, N, N_min and F; see docs/training.md).  `--letter-vracer` restores
+    the letter's values (`LETTER_VRACER`) for all four.
     """
 
     ALGORITHM: ClassVar[str] = "vracer"
 
     batch_size: int = field(default=256, metadata={"help": "B, minibatch of distinct replayed steps"})
     frames_per_gradient_step: float = field(default=2.0, metadata={"help": "F, observed transitions per step "
-                                                                              "(letter: 1, see --paper)"})
+                                                                              "(letter: 1, see --letter-vracer)"})
     memory_size: int = field(default=2**16, metadata={"help": "N, replay memory capacity in steps (letter: 2^18)"})
     warmup_frames: int = field(default=2**13, metadata={"help": "N_min, memory size before the first step "
                                                                  "(letter: 2^15)"})
     lr: float = field(default=5e-4, metadata={"help": "Adam learning rate, annealed as lr / (1 + A k) "
                                                       "(letter: 1e-4)"})
     gamma: float = field(default=0.995, metadata={"help": "discount"})
-    c_max: float = field(default=4.0, metadata={"help": "C of c_max(k) = 1 + C / (1 + A k)"})
+    clip: float = field(default=4.0, metadata={"help": "C, ReF-ER's clip: the trust region c_max(k) = 1 + C / "
+                                                       "(1 + A k)"})
     far_tolerance: float = field(default=0.1, metadata={"help": "D, target far-policy fraction"})
     anneal: float = field(default=5e-7, metadata={"help": "A, annealing of c_max and lr"})
     kl_direction: str = field(default="behavior_current", metadata={"help": "behavior_current (paper) or "
@@ -134,22 +136,23 @@ def task_of(cfg: RunConfig) -> NavigationConfig:
     return task_preset(cfg.task, **overrides)
 
 
-#: the letter's (paper-era smarties) V-RACER values, one flag away from the defaults: `--paper`
-PAPER = {"lr": 1e-4, "memory_size": 2**18, "frames_per_gradient_step": 1.0, "batch_size": 256,
+#: the letter's (paper-era smarties) V-RACER values, one flag away from the defaults: `--letter-vracer`
+LETTER_VRACER = {"lr": 1e-4, "memory_size": 2**18, "frames_per_gradient_step": 1.0, "batch_size": 256,
          "warmup_frames": 2**15}
 
 
 def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: str | None = None) -> RunConfig:
     """A command line with one flag per field of `defaults`' config class, defaulting to `defaults`.
 
-    For V-RACER (`SwimmerConfig`) `--paper` switches the algorithm's hyper-parameters to the letter's values
-    (`PAPER`); flags given explicitly still win.
+    For V-RACER (`VRACERConfig`) `--letter-vracer` switches the algorithm's hyper-parameters to the letter's values
+    (`LETTER_VRACER`); flags given explicitly still win.
     """
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    vracer = isinstance(defaults, SwimmerConfig)
+    vracer = isinstance(defaults, VRACERConfig)
     if vracer:
-        p.add_argument("--paper", action="store_true",
-                       help="use the letter's V-RACER values: " + ", ".join(f"{k}={v:g}" for k, v in PAPER.items()))
+        p.add_argument("--letter-vracer", action="store_true",
+                       help="use the letter's V-RACER values: "
+                       + ", ".join(f"{k}={v:g}" for k, v in LETTER_VRACER.items()))
     for f in dataclasses.fields(defaults):
         flag = "--" + f.name.replace("_", "-")
         value = getattr(defaults, f.name)
@@ -162,8 +165,8 @@ def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: 
             p.add_argument(flag, type=type(value), default=value, help=f.metadata["help"],
                            choices=f.metadata.get("choices"))
     args = p.parse_args(argv)
-    if vracer and args.paper:
-        p.set_defaults(**PAPER)
+    if vracer and args.letter_vracer:
+        p.set_defaults(**LETTER_VRACER)
         args = p.parse_args(argv)
-    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items() if k != "paper"}
+    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items() if k != "letter_vracer"}
     return dataclasses.replace(defaults, **values)

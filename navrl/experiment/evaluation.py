@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-from envs.navigation import EXIT, FAILURE_NAMES, TIMEOUT, CylinderNavigationEnv
+from envs.navigation import EXIT, FAILURE_NAMES, TIMEOUT, NavigationEnv
 
 #: the edges of the navigation area (x_min, x_max, y_min, y_max) by name, in that order; code i + 1 in `exit_side`
 EXIT_SIDES = ("upstream", "downstream", "bottom", "top")
@@ -144,7 +144,7 @@ def evaluation_swimmers(episodes: int) -> int:
 
 @torch.no_grad()
 def evaluate(
-    env: CylinderNavigationEnv,
+    env: NavigationEnv,
     policy: TensorDictModuleBase,
     episodes: int,
     seed: int,
@@ -157,7 +157,7 @@ def evaluate(
     policy's mean action.
 
     The episodes (starts, targets, phases) depend only on `seed` and `episodes`, not on the policy or on the
-    batch `env` was built with (an env of another size is resized: `CylinderNavigationEnv.resized`), so two
+    batch `env` was built with (an env of another size is resized: `NavigationEnv.resized`), so two
     policies evaluated with the same seed and count face the same episodes: with `EVAL_SEED` and 2,500 episodes,
     the common evaluation episodes of every study. `fixed` gives the episodes instead: {"start": (E, 2),
     "target": (E, 2), "start_time": (E,)} (flow time at the start).

@@ -1,6 +1,6 @@
 """A trained swimmer as a small stand-alone file: network weights, normaliser, sensor set and task numbers.
 
-`load_policy(path)` gives back a TensorDict policy for `CylinderNavigationEnv` without the training stack
+`load_policy(path)` gives back a TensorDict policy for `NavigationEnv` without the training stack
 (no buffer, optimiser or collector); it reads exported policy files and full training checkpoints alike, of any
 learner: the payload names its ``algorithm`` and `navrl.policies.build_policy` rebuilds the module.
 """
@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name, task_numbers, task_preset
+from envs.navigation import NavigationConfig, NavigationEnv, task_name, task_numbers, task_preset
 from navrl.policies import build_policy
 
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -69,14 +69,14 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> tuple[T
 
 
 def env_for(payload: dict, num_swimmers: int, device: torch.device | str = "cpu", task: str | None = None,
-            config: NavigationConfig | None = None, **kwargs) -> CylinderNavigationEnv:
+            config: NavigationConfig | None = None, **kwargs) -> NavigationEnv:
     """The env for a saved policy (any learner's): its sensor set on the task it was trained for, or on the named
     `task` preset, or on the task numbers `config`; `kwargs` go to the env (e.g. ``flow=``).  The one way a
     policy's env is built."""
     if task and config is not None:
         raise ValueError("give task (a preset's name) or config (task numbers), not both")
     config = config if config is not None else task_preset(task) if task else task_config(payload)
-    return CylinderNavigationEnv(num_swimmers, sensors=payload["sensors"], config=config, device=device, **kwargs)
+    return NavigationEnv(num_swimmers, sensors=payload["sensors"], config=config, device=device, **kwargs)
 
 
 def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | Path) -> dict[str, str]:

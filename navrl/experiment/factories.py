@@ -1,4 +1,4 @@
-"""Everything a run is built from, built from its `SwimmerConfig`: env, collector, network, memory, loss, learner.
+"""Everything a run is built from, built from its `VRACERConfig`: env, collector, network, memory, loss, learner.
 
 One place for the construction, so a single run (`navrl.experiment.single_run`), a stack of runs
 (`navrl.experiment.stacked_runs`), the benchmarks and the tests build exactly the same objects.
@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import RewardSum, TransformedEnv
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import NavigationConfig, NavigationEnv
 from envs.navigation.sensors import resolve_sensors
 from navrl.vracer.episode_storage import EpisodeStorage
 from navrl.vracer.learner import VRACERTrainer
@@ -21,7 +21,7 @@ from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import ActorCritic, ObservationNormalizer, make_actor_critic
 from navrl.vracer.replay import ReFERReplayBuffer
 
-from .config import RunConfig, SwimmerConfig, task_of
+from .config import RunConfig, VRACERConfig, task_of
 from .learner import VRACERLearner
 
 __all__ = ["check_backend", "finished_episodes", "make_buffer", "make_collector", "make_env", "make_learner",
@@ -33,7 +33,7 @@ def observation_dim(sensors: str) -> int:
     return sum(s.dim for s in resolve_sensors(sensors))
 
 
-def make_network(cfg: SwimmerConfig, device: str | None = None) -> ActorCritic:
+def make_network(cfg: VRACERConfig, device: str | None = None) -> ActorCritic:
     """The run's actor-critic, initialised from ``cfg.seed`` (the global torch RNG is seeded here, so the same
     config gives the same weights wherever the run is built: alone, in a stack, in a benchmark)."""
     torch.manual_seed(cfg.seed)
@@ -42,20 +42,20 @@ def make_network(cfg: SwimmerConfig, device: str | None = None) -> ActorCritic:
     return ac
 
 
-def make_buffer(cfg: SwimmerConfig, task: NavigationConfig, value_network, obs_normalizer: ObservationNormalizer,
+def make_buffer(cfg: VRACERConfig, task: NavigationConfig, value_network, obs_normalizer: ObservationNormalizer,
                 compile: bool | None = None, storage_cls=EpisodeStorage) -> ReFERReplayBuffer:
     """The run's ReF-ER memory: N = memory_size steps, B, gamma, ReF-ER's C, A, D and eta = lr, episodes of at
     most the task's ``max_steps``; sampling seeded by ``cfg.seed``.  ``storage_cls``: e.g. a region of a stacked
     runs' arena (`navrl.vracer.arena`)."""
     return ReFERReplayBuffer(
         capacity=cfg.memory_size, batch_size=cfg.batch_size, max_episode_steps=task.max_steps, gamma=cfg.gamma,
-        clip=cfg.c_max, anneal=cfg.anneal, tolerance=cfg.far_tolerance, eta=cfg.lr, value_network=value_network,
+        clip=cfg.clip, anneal=cfg.anneal, tolerance=cfg.far_tolerance, eta=cfg.lr, value_network=value_network,
         obs_normalizer=obs_normalizer, seed=cfg.seed, compile=cfg.compile if compile is None else compile,
         storage_cls=storage_cls,
     )
 
 
-def make_learner(cfg: SwimmerConfig, task: NavigationConfig) -> tuple[ActorCritic, VRACERTrainer]:
+def make_learner(cfg: VRACERConfig, task: NavigationConfig) -> tuple[ActorCritic, VRACERTrainer]:
     """A single run's network and learner: memory, loss, fused Adam (~30 % faster on CPU), F, N_min and A."""
     ac = make_network(cfg)
     buffer = make_buffer(cfg, task, ac.value, ac.net.normalizer)
@@ -66,7 +66,7 @@ def make_learner(cfg: SwimmerConfig, task: NavigationConfig) -> tuple[ActorCriti
     return ac, trainer
 
 
-def make_vracer_learner(cfg: SwimmerConfig, task: NavigationConfig) -> VRACERLearner:
+def make_vracer_learner(cfg: VRACERConfig, task: NavigationConfig) -> VRACERLearner:
     """`make_learner` as the run layer's `navrl.experiment.learner.Learner`."""
     ac, trainer = make_learner(cfg, task)
     return VRACERLearner(ac, trainer, cfg.net_kwargs(), cfg.sensors, task, cfg.sensor_noise)
@@ -79,7 +79,7 @@ def make_env(sensors: str, num_swimmers: int, seed: int, device: str = "cpu",
     kw = {"config": task} if isinstance(task, NavigationConfig) else {"task": task}
     if sensor_noise:
         kw["relative_noise"] = sensor_noise
-    env = CylinderNavigationEnv(num_swimmers, sensors=sensors, device=device, seed=seed, **kw)
+    env = NavigationEnv(num_swimmers, sensors=sensors, device=device, seed=seed, **kw)
     return TransformedEnv(env, RewardSum())
 
 

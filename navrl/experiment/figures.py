@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from envs.navigation import CylinderNavigationEnv
+from envs.navigation import NavigationEnv
 from envs.navigation.render import draw_flow, plot_trajectories, pyplot
 
 from .evaluation import EvaluationResult
@@ -39,7 +39,7 @@ def heading_field(
     Points inside the cylinder come back as NaN.
     """
     ny, nx = shape
-    env0 = CylinderNavigationEnv(1, sensors=sensors, **(env_kwargs or {}))
+    env0 = NavigationEnv(1, sensors=sensors, **(env_kwargs or {}))
     x0, x1, y0, y1 = env0.config.area
     m = (y1 - y0) / 48  # 0.25 D inside the cylinder task's area
     xs = np.linspace(x0 + m, x1 - m, nx)
@@ -47,7 +47,7 @@ def heading_field(
     xx, yy = np.meshgrid(xs, ys)
     pts = torch.tensor(np.column_stack([xx.ravel(), yy.ravel()]), dtype=torch.float32)
     n = pts.shape[0]
-    env = CylinderNavigationEnv(n, sensors=sensors, flow=env0.flow, config=env0.config, compile_flow=False)
+    env = NavigationEnv(n, sensors=sensors, flow=env0.flow, config=env0.config, compile_flow=False)
     td = env.reset(TensorDict({"start": pts, "target": torch.tensor(target).expand(n, 2).clone(),
                                "start_time": torch.full((n, 1), float(t))}, [n]))
     with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -61,7 +61,7 @@ def plot_heading_field(policy, sensors: str, title: str | None = None, target=(5
     """Arrows of the mean heading over the vorticity field at time t, for a fixed target (the letter's Fig. 5)."""
     plt = pyplot()
     xx, yy, theta = heading_field(policy, sensors, target, t, env_kwargs=env_kwargs)
-    env = CylinderNavigationEnv(1, sensors=sensors, **(env_kwargs or {}))
+    env = NavigationEnv(1, sensors=sensors, **(env_kwargs or {}))
     fig = None
     if ax is None:
         fig, ax = plt.subplots(figsize=(7.5, 5.8))

@@ -11,17 +11,18 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from envs.navigation import NavigationConfig
-from navrl.vracer.learner import VRACERTrainer
+from navrl.vracer.learner import NonFiniteError, VRACERTrainer, all_finite
 from navrl.vracer.networks import ActorCritic
 from navrl.vracer.replay import without_episodes_in_flight
 
 from .export import policy_payload
 
-__all__ = ["Learner", "VRACERLearner", "learner_state"]
+__all__ = ["Learner", "VRACERLearner", "finite_step", "learner_state"]
 
 
 @runtime_checkable
@@ -63,6 +64,19 @@ class Learner(Protocol):
         """Restore from a training checkpoint: ``checkpoint["policy"]`` (the payload) and its learner state."""
 
 
+def finite_step(total: torch.Tensor, params, on_nonfinite: str, step: int) -> bool:
+    """After ``total.backward()``: whether the loss and every gradient of `params` are finite, so the optimiser
+    may step.  If not: ``on_nonfinite="stop"`` raises `NonFiniteError` (nothing was applied), ``"skip"`` zeroes
+    the gradients and returns False (the caller counts the skipped step)."""
+    if all_finite([total.detach(), *(p.grad for p in params)]):
+        return True
+    if on_nonfinite == "stop":
+        raise NonFiniteError("loss" if not torch.isfinite(total) else "gradient", step)
+    for p in params:
+        p.grad = None
+    return False
+
+
 def learner_state(checkpoint: dict) -> dict:
     """A checkpoint's learner state (``"learner"``; checkpoints written before the run layer knew other learners
     call it ``"trainer"``)."""
@@ -84,17 +98,9 @@ class VRACERLearner:
         self._payload_args = (net_kwargs, sensors, task, sensor_noise)
         self._out: TensorDictBase | None = None
 
-    @property
-    def frames(self) -> int:
-        return self.trainer.frames
-
-    @property
-    def steps_done(self) -> int:
-        return self.trainer.steps_done
-
-    @property
-    def skipped_steps(self) -> int:
-        return self.trainer.skipped_steps
+    frames = property(lambda self: self.trainer.frames, doc="transitions observed")
+    steps_done = property(lambda self: self.trainer.steps_done, doc="gradient steps taken")
+    skipped_steps = property(lambda self: self.trainer.skipped_steps, doc="non-finite steps skipped")
 
     def update(self, data: TensorDictBase) -> int:
         owed = self.trainer.observe(data)

@@ -16,5 +16,5 @@ class NaiveHeading(nn.Module):
 
 
 def naive_policy() -> TensorDictModule:
-    """The naive baseline as a policy for `CylinderNavigationEnv` (reads "position" and "target")."""
+    """The naive baseline as a policy for `NavigationEnv` (reads "position" and "target")."""
     return TensorDictModule(NaiveHeading(), in_keys=["position", "target"], out_keys=["action"])

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from tensordict import TensorDictBase
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_record
+from envs.navigation import NavigationConfig, NavigationEnv, task_record
 from navrl.backends.local_collectors import CLOSE_IN_WORKERS
 
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -79,7 +79,7 @@ class Run:
         self.record = EpisodeRecord(window=201)
         self.resumes = 0
         self.logger: ResumableTensorboardLogger | None = None
-        self.eval_env: CylinderNavigationEnv | None = None
+        self.eval_env: NavigationEnv | None = None
         self.next_eval = self.next_ckpt = 0
         self._logged_until = 0
         self.saved_episodes: int | None = None  # episodes of the last checkpoint written (None: none yet)
@@ -161,7 +161,7 @@ class Run:
                                                  purge_step=start + 1 if self.resumes else None)
         if not self.resumes:
             (self.dir / "config.json").write_text(json.dumps(cfg.record(), indent=2))
-        self.eval_env = CylinderNavigationEnv(cfg.eval_episodes, sensors=cfg.sensors, device=cfg.device,
+        self.eval_env = NavigationEnv(cfg.eval_episodes, sensors=cfg.sensors, device=cfg.device,
                                               config=self.task)
         self.next_eval = (start // cfg.eval_every + 1) * cfg.eval_every
         self.next_ckpt = (start // cfg.checkpoint_every + 1) * cfg.checkpoint_every
@@ -261,7 +261,7 @@ class Run:
         wall = time.perf_counter() - self.t0
         save()
         write_policy(self.dir / "policy.pt", payload)
-        env = CylinderNavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
+        env = NavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
         res = evaluate(env, policy, cfg.final_eval_episodes, seed=EVAL_SEED)
         returns = self.record.column("returns")
         for fig, name in ((plot_training_curve(returns, self.record.moving_average(returns),

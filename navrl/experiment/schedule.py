@@ -25,7 +25,7 @@ import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import VRACERConfig
 
 from .factories import observation_dim
 from .stacked_runs import train_many
@@ -42,13 +42,13 @@ TRANSITIONS_PER_EPISODE = {"flow_blind": 51.0, "vorticity": 66.0, "velocity": 84
 STEP_COST_MS = (1.1, 0.55)
 
 
-def estimated_steps(cfg: SwimmerConfig) -> float:
+def estimated_steps(cfg: VRACERConfig) -> float:
     """Gradient steps a run will take: episodes × transitions per episode / F (an estimate, for planning only)."""
     per_episode = TRANSITIONS_PER_EPISODE.get(cfg.sensors, TRANSITIONS_PER_EPISODE["velocity"])
     return cfg.episodes * per_episode / cfg.frames_per_gradient_step
 
 
-def stack_cost(configs: Sequence[SwimmerConfig], step_cost_ms: tuple[float, float] = STEP_COST_MS) -> float:
+def stack_cost(configs: Sequence[VRACERConfig], step_cost_ms: tuple[float, float] = STEP_COST_MS) -> float:
     """Estimated seconds of one stack: ``a max(s_i) + b Σ s_i`` (see the module docstring)."""
     if not configs:
         return 0.0
@@ -61,7 +61,7 @@ def stack_cost(configs: Sequence[SwimmerConfig], step_cost_ms: tuple[float, floa
 class ProcessPlan:
     """What one process trains: its stacks, one after another, and their estimated cost."""
 
-    stacks: list[list[SwimmerConfig]]
+    stacks: list[list[VRACERConfig]]
     estimated_seconds: float
 
     def describe(self) -> str:
@@ -79,7 +79,7 @@ def _compositions(n: int, parts: int):
         yield tuple(bounds[i + 1] - bounds[i] for i in range(parts))
 
 
-def plan_processes(configs: Sequence[SwimmerConfig], processes: int, max_plans: int = 200_000) -> list[ProcessPlan]:
+def plan_processes(configs: Sequence[VRACERConfig], processes: int, max_plans: int = 200_000) -> list[ProcessPlan]:
     """Deal the runs to `processes` processes (see the module docstring); returns one `ProcessPlan` per process
     that has work, slowest first.  Runs keep their order inside a stack."""
     configs = list(configs)
@@ -94,7 +94,7 @@ def plan_processes(configs: Sequence[SwimmerConfig], processes: int, max_plans: 
         choices = [[tuple(len(by_kind[s][p::processes]) for p in range(processes))] for s in kinds]
     best, best_key = None, None
     for split in itertools.product(*choices):
-        groups: list[dict[int, list[SwimmerConfig]]] = [{} for _ in range(processes)]
+        groups: list[dict[int, list[VRACERConfig]]] = [{} for _ in range(processes)]
         for s, counts in zip(kinds, split, strict=True):
             runs = iter(by_kind[s])
             for p, n in enumerate(counts):

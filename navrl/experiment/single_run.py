@@ -10,18 +10,18 @@ a task).
 from __future__ import annotations
 
 from . import training
-from .config import SwimmerConfig
+from .config import VRACERConfig
 from .factories import make_vracer_learner
 
 __all__ = ["main", "train"]
 
 
-def train(cfg: SwimmerConfig) -> dict:
+def train(cfg: VRACERConfig) -> dict:
     """Train one V-RACER swimmer; returns the final evaluation summary (also written to <run>/summary.json).
     Expected faults raise :class:`~navrl.experiment.run.RunStopped` (see `navrl.experiment.training.train`)."""
     return training.train(cfg, make_vracer_learner)
 
 
-def main(defaults: SwimmerConfig, description: str | None = None, argv: list[str] | None = None) -> int:
+def main(defaults: VRACERConfig, description: str | None = None, argv: list[str] | None = None) -> int:
     """A V-RACER recipe's command line (`navrl.experiment.training.main`)."""
     return training.main(defaults, make_vracer_learner, description=description, argv=argv)

@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from navrl.experiment.config import SwimmerConfig, task_of
+from navrl.experiment.config import VRACERConfig, task_of
 from navrl.experiment.export import policy_payload
 from navrl.experiment.factories import make_buffer, make_collector, make_network, observation_dim
 from navrl.experiment.learner import VRACERLearner, learner_state
@@ -52,7 +52,7 @@ PER_RUN_FIELDS = frozenset({"seed", "episodes", "name", "out_dir", "resume", "ev
                             "final_eval_episodes", "checkpoint_every", "progress", "sensors"})
 
 
-def check_stackable(configs: list[SwimmerConfig]) -> None:
+def check_stackable(configs: list[VRACERConfig]) -> None:
     """Raise a clear error unless the configs can train as one stack (see `PER_RUN_FIELDS`)."""
     if not configs:
         raise ValueError("train_many needs at least one config")
@@ -120,7 +120,7 @@ class _Stacked:
     summary: dict | None = None
 
     @property
-    def cfg(self) -> SwimmerConfig:
+    def cfg(self) -> VRACERConfig:
         return self.run.cfg
 
     @property
@@ -128,7 +128,7 @@ class _Stacked:
         return self.run.record
 
 
-def train_many(configs: list[SwimmerConfig], progress: bool | None = None, position: int = 0) -> list[dict]:
+def train_many(configs: list[VRACERConfig], progress: bool | None = None, position: int = 0) -> list[dict]:
     """Train the runs of `configs` (one network and learner set-up, sensor sets of one
     observation size: see `check_stackable`) together; returns each run's summary,
     in order, as `train` returns and writes it (plus the stacking details).  `position`: the progress bar's line
@@ -144,7 +144,7 @@ class MultiRunTrainer:
     evaluation, checkpoints, freezing finished runs).
     """
 
-    def __init__(self, configs: list[SwimmerConfig], progress: bool | None = None, position: int = 0):
+    def __init__(self, configs: list[VRACERConfig], progress: bool | None = None, position: int = 0):
         configs = list(configs)
         check_stackable(configs)
         self.configs = configs
@@ -347,6 +347,6 @@ class MultiRunTrainer:
                                  stacked_phase_seconds=dict(self.timing))
 
 
-def configs_for_seeds(base: SwimmerConfig, seeds: list[int], **overrides) -> list[SwimmerConfig]:
+def configs_for_seeds(base: VRACERConfig, seeds: list[int], **overrides) -> list[VRACERConfig]:
     """One config per seed from `base` (with `overrides`), collecting in-process as stacked runs do."""
     return [dataclasses.replace(base, seed=int(s), workers=0, **overrides) for s in seeds]

@@ -1,7 +1,7 @@
 """The actor and critics of the TorchRL learners (SAC, PPO): an MLP to a tanh-squashed Gaussian heading, inputs
 normalised.
 
-Our swimmers steer by a heading θ (`CylinderNavigationEnv`'s action, an angle).  A squashed Gaussian needs a bounded
+Our swimmers steer by a heading θ (`NavigationEnv`'s action, an angle).  A squashed Gaussian needs a bounded
 interval; :data:`HEADING_RANGE` is one full turn centred on "straight at the target" of the cylinder tasks (start
 below, target above: θ = π/2), so every heading is reachable without saturating and the interval's seam lies at
 θ = −π/2, swimming straight away from the target.  The normaliser is a frozen pair of buffers (``loc``, ``scale``)
@@ -21,7 +21,7 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 from navrl.vracer.networks import ObservationNormalizer
 
 __all__ = ["ACTIVATIONS", "HEADING_RANGE", "SCALES", "Critic", "TanhNormalNet", "copy_normalizer",
-           "make_tanh_normal_actor", "observation_moments"]
+           "make_tanh_normal_actor", "observation_moments", "task_actor"]
 
 #: (low, high) of the squashed heading: one turn centred on θ = π/2
 HEADING_RANGE = (-0.5 * math.pi, 1.5 * math.pi)
@@ -96,6 +96,21 @@ def make_tanh_normal_actor(obs_dim: int, action_dim: int = 1, *, hidden: tuple[i
     actor = ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["action"], distribution_class=TanhNormal,
                                distribution_kwargs={"low": float(low), "high": float(high)},
                                return_log_prob=return_log_prob)
+    return net, actor
+
+
+def task_actor(sensors: str, task, seed: int, *, envs: int = 64, sensor_noise: float = 0.0, **actor_kwargs
+               ) -> tuple[TanhNormalNet, ProbabilisticActor]:
+    """`make_tanh_normal_actor` for a sensor set on a task: initialised from `seed`, its normaliser set from a
+    random-heading rollout of `envs` swimmers of the task (what SAC's and PPO's recipes train)."""
+    from envs.navigation import NavigationEnv
+    from envs.navigation.sensors import resolve_sensors
+
+    torch.manual_seed(seed)
+    net, actor = make_tanh_normal_actor(sum(s.dim for s in resolve_sensors(sensors)), 1, **actor_kwargs)
+    kw = {"relative_noise": sensor_noise} if sensor_noise else {}
+    env = NavigationEnv(envs, sensors=sensors, config=task, seed=seed, **kw)
+    net.normalizer.update_(*observation_moments(env, seed=seed))
     return net, actor
 
 

@@ -1,7 +1,7 @@
 """Ablations of the study: one change at a time, 5 seeds on the swimmer it concerns, against the study's baseline.
 
 An ablation is a `reproduce.py` study of one swimmer with one change (hyper-parameters through ``--set`` or
-``--paper``, a longer budget, another flow), written to ``results/ablations/<name>/`` in the study's own format
+``--letter-vracer``, a longer budget, another flow), written to ``results/ablations/<name>/`` in the study's own format
 (``runs.csv``, ``periodic_evaluations.csv``, ``summary.json``, figures, policies).  `compare` reads it beside the
 baseline study of the same task and swimmer: the 5-seed mean ± std of each and the difference in units of the
 baseline's std.  Every ablation evaluates on the common evaluation episodes (nothing is tuned on them).
@@ -82,14 +82,14 @@ _FAMILY_DOMAIN = (-16.0, 22.0, 16.0)
 #: the ablations the two studies call for (see docs/study.md, "Ablations"); each is run by
 #: ``python recipes/ablations.py run <name>`` and lands in results/ablations/<name>/
 ABLATIONS = {a.name: a for a in (
-    Ablation("flow_blind_paper", "flow_blind", "the letter's V-RACER values (--paper: lr 1e-4, N 2^18, "
-             "N_min 2^15, F 1)", ("--paper",)),
+    Ablation("flow_blind_paper", "flow_blind", "the letter's V-RACER values (--letter-vracer: lr 1e-4, N 2^18, "
+             "N_min 2^15, F 1)", ("--letter-vracer",)),
     Ablation("flow_blind_lr1e-4", "flow_blind", "learning rate 1e-4 (ours 5e-4), all else ours",
              ("--set", "lr=0.0001")),
     Ablation("flow_blind_memory2e18", "flow_blind", "memory N = 2^18 (ours 2^16), all else ours",
              ("--set", "memory_size=262144")),
     Ablation("flow_blind_cmax2", "flow_blind", "ReF-ER C = 2 (ours 4): a tighter trust region, all else ours",
-             ("--set", "c_max=2.0")),
+             ("--set", "clip=2.0")),
     Ablation("flow_blind_tall_domain", "flow_blind", "the flow: our Re = 400 wake recomputed in a domain twice as "
              "tall (±16 D, blockage 3.1 %; ours ±8 D, 6.2 %), trained and evaluated on it",
              wake=TALL_WAKE),

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_numbers
+from envs.navigation import NavigationConfig, NavigationEnv, task_numbers
 from envs.navigation.flows import channel_scales
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
@@ -105,7 +105,7 @@ def noise_sweep(
             if sigma == 0 or not senses_flow:
                 res = clean
             else:
-                env = CylinderNavigationEnv(env0.batch_size[0], sensors=payload["sensors"], config=config,
+                env = NavigationEnv(env0.batch_size[0], sensors=payload["sensors"], config=config,
                                             flow=env0.flow, relative_noise=sigma)
                 res = evaluate(env, module, episodes, seed=seed, keep_trajectories=0, fixed=fixed)
             used = {c: sigma * scales[c] for s in env0.sensors for c in s.channels}

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from navrl.backends.ray_runtime import ray_runtime, require_ray
-from navrl.experiment.config import SwimmerConfig
+from navrl.experiment.config import VRACERConfig
 from navrl.experiment.single_run import train
 
 __all__ = ["SweepError", "run_on_ray"]
@@ -34,7 +34,7 @@ class SweepError(RuntimeError):
         self.summaries, self.failures = summaries, failures
 
 
-def _train_task(cfg: SwimmerConfig) -> dict:
+def _train_task(cfg: VRACERConfig) -> dict:
     """One sweep run inside a Ray worker: train, and say where its files are."""
     import ray
 
@@ -52,7 +52,7 @@ def _train_task(cfg: SwimmerConfig) -> dict:
 
 
 def run_on_ray(
-    configs: Sequence[SwimmerConfig],
+    configs: Sequence[VRACERConfig],
     address: str | None = None,
     *,
     cpus_per_run: float | None = None,
@@ -68,7 +68,7 @@ def run_on_ray(
     sees (or the files stay on the node that ran them).
 
     Args:
-        configs: one :class:`~navrl.experiment.config.SwimmerConfig` per run, ``backend="local"`` (a run's
+        configs: one :class:`~navrl.experiment.config.VRACERConfig` per run, ``backend="local"`` (a run's
             collectors are its own processes on its node; nested Ray collectors would compete with the sweep for
             CPUs).
         address: Ray cluster address; ``None`` uses this process's Ray or starts a local instance for the sweep.

@@ -12,7 +12,7 @@ from dataclasses import dataclass, replace
 
 from tqdm import tqdm
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_preset
+from envs.navigation import NavigationConfig, NavigationEnv, task_preset
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.policies import naive_policy
 
@@ -33,7 +33,7 @@ def sensitivity_variants(flow_bounds: tuple[float, float, float, float] | None =
     area); time limit 100, 200, 400 steps; our navigation area vs the whole stored flow window (each at D/12 and
     D/6, step ends).  `flow_bounds`: the stored window (default: the packaged dataset's)."""
     letter = task_preset("letter")
-    bounds = flow_bounds if flow_bounds is not None else CylinderNavigationEnv(1, sensors="flow_blind").flow.bounds
+    bounds = flow_bounds if flow_bounds is not None else NavigationEnv(1, sensors="flow_blind").flow.bounds
     radii = {"D/12": 1 / 12, "D/6": 1 / 6, "D/4": 1 / 4}
     rows = []
     for rname, r in radii.items():
@@ -57,11 +57,11 @@ def naive_sensitivity(episodes: int, seed: int, variants: list[Variant] | None =
                       progress: bool = True) -> list[dict]:
     """Naive success (and how the failures ended) for every variant over the same `episodes` episodes."""
     variants = variants if variants is not None else sensitivity_variants()
-    flow = CylinderNavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind").flow  # loaded once for every row
+    flow = NavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind").flow  # loaded once for every row
     policy = naive_policy()
     rows = []
     for v in tqdm(variants, desc="naive sensitivity", unit="variant", disable=not progress):
-        env = CylinderNavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind", flow=flow, config=v.task)
+        env = NavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind", flow=flow, config=v.task)
         res = evaluate(env, policy, episodes, seed=seed, keep_trajectories=0)
         rows.append({"factor": v.factor, "label": v.label, "success_rate": res.success_rate,
                      "successes": int(res.success.sum()), "episodes": res.episodes,

@@ -22,9 +22,9 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
 
-from envs.navigation import CylinderNavigationEnv, NavigationConfig, task_name, task_record
+from envs.navigation import NavigationConfig, NavigationEnv, task_name, task_record
 from navrl.experiment.checkpoint import load_checkpoint
-from navrl.experiment.config import EVAL_SEED, SwimmerConfig
+from navrl.experiment.config import EVAL_SEED, VRACERConfig
 from navrl.experiment.evaluation import EXIT_SIDES, EvaluationResult, evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, load_policy, tensorboard_scalars
 from navrl.experiment.monitor import ResumableTensorboardLogger
@@ -38,36 +38,36 @@ __all__ = ["evaluate_naive", "evaluate_policy_file", "evaluate_runs", "evaluatio
            "success_table", "summarize", "train_study", "versus_published", "write_tables"]
 
 #: per swimmer, its runs' evaluations: (config, result) for each seed
-Evaluations = dict[str, list[tuple[SwimmerConfig, EvaluationResult]]]
+Evaluations = dict[str, list[tuple[VRACERConfig, EvaluationResult]]]
 
 
 # ---------------------------------------------------------------------------------------------------- the runs
 def parse_overrides(items: list[str]) -> dict:
-    """`NAME=VALUE` pairs as typed `SwimmerConfig` fields (bools: true/false; tuples: comma-separated numbers of
+    """`NAME=VALUE` pairs as typed `VRACERConfig` fields (bools: true/false; tuples: comma-separated numbers of
     the field's type, e.g. ``hidden=64,64`` or ``area=-2,28,-10,10``).
 
     Raises `ValueError` for an item that is not ``NAME=VALUE`` with ``NAME`` a field."""
-    defaults = dataclasses.asdict(SwimmerConfig())
+    defaults = dataclasses.asdict(VRACERConfig())
     out = {}
     for item in items:
         name, sep, text = item.partition("=")
         if not sep or name not in defaults:
-            raise ValueError(f"--set {item!r}: expected NAME=VALUE with NAME a SwimmerConfig field")
+            raise ValueError(f"--set {item!r}: expected NAME=VALUE with NAME a VRACERConfig field")
         kind = type(defaults[name])
         if kind is bool:
             out[name] = text.lower() in ("1", "true", "yes", "on")
         elif kind is tuple:
-            of = next(f for f in dataclasses.fields(SwimmerConfig) if f.name == name).metadata.get("type", int)
+            of = next(f for f in dataclasses.fields(VRACERConfig) if f.name == name).metadata.get("type", int)
             out[name] = tuple(of(v) for v in text.split(","))
         else:
             out[name] = kind(text)
     return out
 
 
-def study_configs(args: argparse.Namespace) -> dict[str, list[SwimmerConfig]]:
-    """One config per (swimmer, seed): `SwimmerConfig()` defaults, the study's budget, collection in-process."""
+def study_configs(args: argparse.Namespace) -> dict[str, list[VRACERConfig]]:
+    """One config per (swimmer, seed): `VRACERConfig()` defaults, the study's budget, collection in-process."""
     runs_dir = args.out / "runs"
-    base = dataclasses.replace(SwimmerConfig(), task=args.task, **args.overrides)
+    base = dataclasses.replace(VRACERConfig(), task=args.task, **args.overrides)
     return {s: [dataclasses.replace(base, sensors=s, seed=args.first_seed + i, episodes=args.episodes, workers=0,
                                     out_dir=str(runs_dir), name="", resume=args.resume, threads=args.threads,
                                     progress=not args.no_progress)
@@ -75,7 +75,7 @@ def study_configs(args: argparse.Namespace) -> dict[str, list[SwimmerConfig]]:
             for s in args.swimmers}
 
 
-def make_study_dirs(out: Path, configs: dict[str, list[SwimmerConfig]], resume: bool) -> Path:
+def make_study_dirs(out: Path, configs: dict[str, list[VRACERConfig]], resume: bool) -> Path:
     """Create ``<out>/figures`` and ``<out>/runs`` (git-ignored: checkpoints are too large to commit); returns the
     runs folder.  Raises `FileExistsError` if runs of this study are there already and `resume` is not set, so a
     second study never overwrites the first by accident."""
@@ -90,7 +90,7 @@ def make_study_dirs(out: Path, configs: dict[str, list[SwimmerConfig]], resume: 
     return runs_dir
 
 
-def train_study(configs: dict[str, list[SwimmerConfig]], backend: str, ray_address: str | None,
+def train_study(configs: dict[str, list[VRACERConfig]], backend: str, ray_address: str | None,
                 processes: int = 1) -> dict:
     """Train every run; returns where the training time went: per process its plan, estimate, stacks' wall times
     and its own wall time (the whole Ray sweep for `ray`).
@@ -121,11 +121,11 @@ def evaluate_policy_file(path: Path, episodes: int, task: NavigationConfig, keep
 
 def evaluate_naive(episodes: int, task: NavigationConfig, keep: int = 30) -> EvaluationResult:
     """The naive heading (straight at the target) on the same common evaluation episodes."""
-    env = CylinderNavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind", config=task)
+    env = NavigationEnv(evaluation_swimmers(episodes), sensors="flow_blind", config=task)
     return evaluate(env, naive_policy(), episodes, seed=EVAL_SEED, keep_trajectories=keep)
 
 
-def evaluate_runs(configs: dict[str, list[SwimmerConfig]], runs_dir: Path, episodes: int, task: NavigationConfig
+def evaluate_runs(configs: dict[str, list[VRACERConfig]], runs_dir: Path, episodes: int, task: NavigationConfig
                   ) -> tuple[list[dict], Evaluations, dict[str, list[tuple[int, torch.Tensor]]]]:
     """Every trained run on `episodes` common evaluation episodes: (one row per run for the tables, each
     swimmer's (config, result) pairs, each swimmer's (seed, training returns) for the training curves)."""
@@ -179,7 +179,7 @@ def representative_runs(
     return representative, policies
 
 
-def evaluation_curves(configs: dict[str, list[SwimmerConfig]], runs_dir: Path
+def evaluation_curves(configs: dict[str, list[VRACERConfig]], runs_dir: Path
                       ) -> dict[str, list[tuple[int, list[tuple[int, float]]]]]:
     """Each run's periodic-evaluation success rate read back from its TensorBoard files: per swimmer, (seed,
     [(training episode, success rate), ...]) for every seed."""
@@ -210,7 +210,7 @@ def versus_published(table: dict[str, dict], task: str = "published") -> dict[st
     return out
 
 
-def summarize(args: argparse.Namespace, command: list[str], configs: dict[str, list[SwimmerConfig]],
+def summarize(args: argparse.Namespace, command: list[str], configs: dict[str, list[VRACERConfig]],
               task: NavigationConfig, *, table: dict[str, dict], runs: list[dict], naive: EvaluationResult,
               wake: dict | None, figures: dict[str, Path], outputs: dict[str, str], wall_seconds: dict) -> dict:
     """Everything the study found, machine-readable (``summary.json``): its settings, where the time went, ours

@@ -16,7 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from envs.flow import FlowField
-from envs.navigation import CylinderNavigationEnv, NavigationConfig
+from envs.navigation import NavigationConfig, NavigationEnv
 from navrl.experiment.evaluation import EvaluationResult
 
 __all__ = ["WAKE_BAND", "convection_speed", "pick_wake_path", "replay_episode"]
@@ -77,7 +77,7 @@ def replay_episode(policy: TensorDictModuleBase, sensors: str, start, target, st
     heading at every step.  The episode is TorchRL's own `env.rollout` from the given reset, so it is the very
     episode the evaluation ran (same env dynamics, the policy's mean action).
     """
-    env = CylinderNavigationEnv(1, sensors=sensors, compile_flow=False, config=task)
+    env = NavigationEnv(1, sensors=sensors, compile_flow=False, config=task)
     td = env.reset(TensorDict({"start": torch.as_tensor(start, dtype=torch.float32).reshape(1, 2),
                                "target": torch.as_tensor(target, dtype=torch.float32).reshape(1, 2),
                                "start_time": torch.tensor([[float(start_time)]])}, [1]))

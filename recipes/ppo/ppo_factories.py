@@ -22,8 +22,7 @@ from torchrl.objectives.value import GAE
 
 from envs.navigation import NavigationConfig
 from navrl.experiment.config import RunConfig
-from navrl.experiment.factories import make_env, observation_dim
-from navrl.policies.tanh_normal import Critic, copy_normalizer, make_tanh_normal_actor, observation_moments
+from navrl.policies.tanh_normal import Critic, copy_normalizer, task_actor
 
 
 @dataclass
@@ -53,13 +52,9 @@ class PPOConfig(RunConfig):
 def make_actor(cfg: PPOConfig, task: NavigationConfig):
     """(actor network, actor module): the squashed Gaussian heading with a state-independent scale, writing the
     action's log-probability for the loss; its normaliser set from a random-heading rollout of the task."""
-    torch.manual_seed(cfg.seed)
-    net, actor = make_tanh_normal_actor(observation_dim(cfg.sensors), 1, hidden=tuple(cfg.hidden),
-                                        activation=cfg.activation, scale_lb=cfg.scale_lb, scale="independent",
-                                        return_log_prob=True)
-    env = make_env(cfg.sensors, cfg.envs_per_worker, cfg.seed, task=task, sensor_noise=cfg.sensor_noise)
-    net.normalizer.update_(*observation_moments(env, seed=cfg.seed))
-    return net, actor
+    return task_actor(cfg.sensors, task, cfg.seed, envs=cfg.envs_per_worker, sensor_noise=cfg.sensor_noise,
+                      hidden=tuple(cfg.hidden), activation=cfg.activation, scale_lb=cfg.scale_lb,
+                      scale="independent", return_log_prob=True)
 
 
 def make_critic(cfg: PPOConfig, actor_net) -> ValueOperator:

@@ -24,8 +24,8 @@ from tensordict import TensorDictBase
 
 from envs.navigation import NavigationConfig
 from navrl.experiment.export import policy_payload
+from navrl.experiment.learner import finite_step
 from navrl.experiment.training import main
-from navrl.vracer.learner import NonFiniteError, all_finite
 
 LOSS_KEYS = ("loss_objective", "loss_critic", "loss_entropy")
 
@@ -70,10 +70,7 @@ class PPOLearner:
         total.backward()
         params = [p for group in self.optimizer.param_groups for p in group["params"]]
         self.steps_done += 1
-        if not all_finite([total.detach(), *(p.grad for p in params)]):
-            if self.cfg.on_nonfinite == "stop":
-                raise NonFiniteError("loss" if not torch.isfinite(total) else "gradient", self.steps_done - 1)
-            self.optimizer.zero_grad(set_to_none=True)
+        if not finite_step(total, params, self.cfg.on_nonfinite, self.steps_done - 1):
             self.skipped_steps += 1
             return
         torch.nn.utils.clip_grad_norm_(params, self.cfg.max_grad_norm)

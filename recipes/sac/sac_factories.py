@@ -23,8 +23,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 
 from envs.navigation import NavigationConfig
 from navrl.experiment.config import RunConfig
-from navrl.experiment.factories import make_env, observation_dim
-from navrl.policies.tanh_normal import Critic, copy_normalizer, make_tanh_normal_actor, observation_moments
+from navrl.policies.tanh_normal import Critic, copy_normalizer, task_actor
 
 #: what the memory keeps of a collected transition (the rest of the batch is for logging and evaluation)
 TRANSITION_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
@@ -55,12 +54,8 @@ class SACConfig(RunConfig):
 def make_actor(cfg: SACConfig, task: NavigationConfig):
     """(actor network, actor module): the squashed Gaussian heading, its normaliser set from a random-heading
     rollout of the task (seeded by the run's seed)."""
-    torch.manual_seed(cfg.seed)
-    net, actor = make_tanh_normal_actor(observation_dim(cfg.sensors), 1, hidden=tuple(cfg.hidden),
-                                        activation=cfg.activation, scale_lb=cfg.scale_lb, scale="state")
-    env = make_env(cfg.sensors, cfg.envs_per_worker, cfg.seed, task=task, sensor_noise=cfg.sensor_noise)
-    net.normalizer.update_(*observation_moments(env, seed=cfg.seed))
-    return net, actor
+    return task_actor(cfg.sensors, task, cfg.seed, envs=cfg.envs_per_worker, sensor_noise=cfg.sensor_noise,
+                      hidden=tuple(cfg.hidden), activation=cfg.activation, scale_lb=cfg.scale_lb, scale="state")
 
 
 def make_qvalue(cfg: SACConfig, actor_net) -> ValueOperator:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import sys
 
-import torch
 from sac_factories import (
     TRANSITION_KEYS,
     SACConfig,
@@ -32,8 +31,8 @@ from tensordict import TensorDictBase
 
 from envs.navigation import NavigationConfig
 from navrl.experiment.export import policy_payload
+from navrl.experiment.learner import finite_step
 from navrl.experiment.training import main
-from navrl.vracer.learner import NonFiniteError, all_finite
 
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_alpha")
 
@@ -71,12 +70,9 @@ class SACLearner:
         total = sum(losses[k] for k in LOSS_KEYS)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
-        grads = [p.grad for group in self.optimizer.param_groups for p in group["params"]]
+        params = [p for group in self.optimizer.param_groups for p in group["params"]]
         self.steps_done += 1
-        if not all_finite([total.detach(), *grads]):
-            if self.cfg.on_nonfinite == "stop":
-                raise NonFiniteError("loss" if not torch.isfinite(total) else "gradient", self.steps_done - 1)
-            self.optimizer.zero_grad(set_to_none=True)
+        if not finite_step(total, params, self.cfg.on_nonfinite, self.steps_done - 1):
             self.skipped_steps += 1
             return
         self.optimizer.step()
