@@ -6,9 +6,10 @@ learners), interleaved: a single run's and a stacked run's gradient steps per se
 
 Each round runs, in each tree in turn (fresh processes, `PYTHONPATH` set to the tree, one torch thread): a single
 V-RACER run of `--episodes` velocity episodes collecting in-process (`recipes/train_velocity.py --workers 0`,
-periodic evaluation off), and a stack of `--stack` such runs in one process (`train_many`).  Steps per second are
-what each run measures over its own loop (`summary.json`); the best round of each is printed, with the load
-average before and after (run it on an idle machine).
+periodic evaluation off, a 2,048-transition warm-up so that short budgets step too), and a stack of `--stack`
+such runs in one process (`train_many`).  Steps per second are what each run measures over its own loop (`summary.json`, compilation included: the first round also warms
+torch's compile cache for the tree that runs second, so use at least 2 rounds); the best round of each is
+printed, with the load average before and after (run it on an idle machine).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import json, sys
 from navrl.experiment import config, stacked_runs
 base = getattr(config, "VRACERConfig", None) or config.SwimmerConfig
 cfg = base(sensors="velocity", episodes={episodes}, eval_every=10**9, final_eval_episodes=100, out_dir={out!r},
-           progress=False)
+           warmup_frames=2048, progress=False)
 summaries = stacked_runs.train_many(stacked_runs.configs_for_seeds(cfg, list(range({stack}))))
 print(json.dumps([s["gradient_steps_per_second"] for s in summaries]))
 """
@@ -36,7 +37,8 @@ print(json.dumps([s["gradient_steps_per_second"] for s in summaries]))
 
 def single(tree: Path, episodes: int, out: str) -> float:
     cmd = [sys.executable, str(tree / "recipes/train_velocity.py"), "--episodes", str(episodes), "--workers", "0",
-           "--eval-every", str(10**9), "--final-eval-episodes", "100", "--out-dir", out, "--no-progress"]
+           "--eval-every", str(10**9), "--final-eval-episodes", "100", "--warmup-frames", "2048", "--out-dir", out,
+           "--no-progress"]
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
     subprocess.run(cmd, env=env, check=True, capture_output=True, cwd=tree)
     return json.loads((Path(out) / "velocity_seed0" / "summary.json").read_text())["gradient_steps_per_second"]
@@ -73,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average after: {os.getloadavg()}")
     for kind in ("single", "stacked"):
         b, a = best[("before", kind)], best[("after", kind)]
-        print(f"best {kind:7s}: before {b:6.0f}, after {a:6.0f} ({100 * (a / b - 1):+.1f} %)")
+        change = f"{100 * (a / b - 1):+.1f} %" if b > 0 else "no steps: raise --episodes past the warm-up"
+        print(f"best {kind:7s}: before {b:6.0f}, after {a:6.0f} ({change})")
     return 0
 
 
