@@ -7,9 +7,10 @@ learners), interleaved: a single run's and a stacked run's gradient steps per se
 Each round runs, in each tree in turn (fresh processes, `PYTHONPATH` set to the tree, one torch thread): a single
 V-RACER run of `--episodes` velocity episodes collecting in-process (`recipes/train_velocity.py --workers 0`,
 periodic evaluation off, a 2,048-transition warm-up so that short budgets step too), and a stack of `--stack`
-such runs in one process (`train_many`).  Steps per second are what each run measures over its own loop (`summary.json`, compilation included: the first round also warms
-torch's compile cache for the tree that runs second, so use at least 2 rounds); the best round of each is
-printed, with the load average before and after (run it on an idle machine).
+such runs in one process (`train_many`).  Steps per second are what each run measures over its own loop
+(`summary.json`, compilation included: the first round also warms torch's compile cache for the tree that runs
+second, so use at least 2 rounds); the best round of each is printed, with the load average before and after
+(run it on an idle machine).
 """
 
 from __future__ import annotations
