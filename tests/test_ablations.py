@@ -123,3 +123,38 @@ def test_a_flow_ablation_trains_and_evaluates_on_its_own_wake(tmp_path):
     same = evaluate_policy_file(base / "policies" / "flow_blind_seed0.pt", 64, task_preset("published"))
     assert rows[0]["success_rate"] == same.success_rate and rows[0]["timeout"] == same.failure_breakdown()["timeout"]
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["task"]["flow"] == str(wake)
+
+
+def test_the_area_and_wake_ablations_name_their_area_window_and_wakes(tmp_path, monkeypatch):
+    """Issue 29's rows: the large area trains with `--area` on a wake stored over it (its window in the
+    generating command), the Re = 100 / 200 rows on the family's wakes."""
+    import navrl.studies.reynolds as reynolds
+    from navrl.experiment.config import VRACERConfig, task_of
+    from navrl.studies.study import parse_overrides
+
+    a = ABLATIONS["flow_blind_large_area"]
+    cmd = a.command(tmp_path / "out", tmp_path / "wakes")
+    area = parse_overrides([cmd[cmd.index("--set") + 1]])["area"]
+    assert area == (-2.0, 28.0, -10.0, 10.0)
+    assert task_of(VRACERConfig(task="published", area=area)).area == area
+    assert cmd[cmd.index("--flow") + 1].endswith("domain-16_36_16/re400_d32.h5")
+    calls = []
+    monkeypatch.setattr(reynolds, "ensure_wake", lambda *args, **kw: calls.append((args, kw)) or Path("w.h5"))
+    a.flow_path(tmp_path, generate=True)
+    assert calls[0][1]["extra"] == ("--window", "-2.5", "28.5", "-10.5", "10.5")
+    window = a.wake_window
+    assert window[0] < area[0] and window[1] > area[1] and window[2] < area[2] and window[3] > area[3]
+    for re in (100, 200):
+        for swimmer in ("flow_blind", "vorticity"):
+            b = ABLATIONS[f"{swimmer}_re{re}"]
+            assert b.swimmer == swimmer and b.wake == (float(re), 32, reynolds.FAMILY_DOMAIN) and b.trains
+
+
+def test_a_run_area_is_checked():
+    from navrl.experiment.config import VRACERConfig, parse_args, task_of
+
+    cfg = parse_args(VRACERConfig(), ["--area", "-2", "28", "-10", "10", "--task", "published"])
+    assert cfg.area == (-2.0, 28.0, -10.0, 10.0) and task_of(cfg).area == cfg.area
+    assert task_of(VRACERConfig(task="published")).area == (-2.0, 14.0, -6.0, 6.0)
+    with pytest.raises(ValueError, match="x_min x_max y_min y_max"):
+        task_of(VRACERConfig(area=(0.0, 1.0)))
