@@ -29,7 +29,7 @@ from navrl.backends.local_collectors import CLOSE_IN_WORKERS
 
 from .checkpoint import load_checkpoint, save_checkpoint
 from .config import EVAL_SEED, RunConfig
-from .evaluation import evaluate
+from .evaluation import evaluate, evaluation_swimmers
 from .export import write_policy
 from .factories import finished_episodes
 from .figures import plot_evaluation, plot_heading_field, plot_training_curve
@@ -161,8 +161,8 @@ class Run:
                                                  purge_step=start + 1 if self.resumes else None)
         if not self.resumes:
             (self.dir / "config.json").write_text(json.dumps(cfg.record(), indent=2))
-        self.eval_env = NavigationEnv(cfg.eval_episodes, sensors=cfg.sensors, device=cfg.device,
-                                              config=self.task)
+        self.eval_env = NavigationEnv(evaluation_swimmers(cfg.eval_episodes), sensors=cfg.sensors,
+                                      device=cfg.device, config=self.task)
         self.next_eval = (start // cfg.eval_every + 1) * cfg.eval_every
         self.next_ckpt = (start // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         self.t0 = time.perf_counter()
@@ -261,7 +261,8 @@ class Run:
         wall = time.perf_counter() - self.t0
         save()
         write_policy(self.dir / "policy.pt", payload)
-        env = NavigationEnv(cfg.final_eval_episodes, sensors=cfg.sensors, device=cfg.device, config=task)
+        env = NavigationEnv(evaluation_swimmers(cfg.final_eval_episodes), sensors=cfg.sensors, device=cfg.device,
+                            config=task)
         res = evaluate(env, policy, cfg.final_eval_episodes, seed=EVAL_SEED)
         returns = self.record.column("returns")
         for fig, name in ((plot_training_curve(returns, self.record.moving_average(returns),
