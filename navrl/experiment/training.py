@@ -66,6 +66,9 @@ def _train(cfg: RunConfig, task: NavigationConfig, run: Run, make_learner: Learn
 
     # 1. the learner: its networks, memory, losses and optimisers
     learner = make_learner(cfg, task)
+    if learner.algorithm != cfg.algorithm:
+        raise ValueError(f"the learner is {learner.algorithm!r} but its config {type(cfg).__name__} names "
+                         f"{cfg.algorithm!r}: set the config's ALGORITHM to the learner's")
 
     # 2. resume: everything but the envs' episodes in flight, which restart
     state = run.resume_state()
