@@ -6,8 +6,9 @@ cue; the letter: 47.2 %).
     python recipes/train_vorticity.py --resume           # continue a killed run from its last checkpoint
     tensorboard --logdir runs/tensorboard         # watch it
 
-The whole story (env, policy, collector, ReF-ER memory, V-RACER loss, optimiser, logger, loop) is
-`navrl.experiment.single_run.train`; this file only says which swimmer. Every hyper-parameter is a flag (see --help).
+V-RACER's learner (network, ReF-ER memory, loss, Adam: `navrl.experiment.factories.make_vracer_learner`) in the one
+training loop of every learner (`navrl.experiment.training.train`: collector, logger, evaluations, checkpoints);
+this file only says which swimmer. Every hyper-parameter is a flag (see --help).
 """
 
 import sys
