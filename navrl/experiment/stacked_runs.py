@@ -1,7 +1,7 @@
 """Train K runs in one process: `train_many(configs)` is `train(cfg)` for each config, stacked.
 
-Read it beside `navrl.experiment.single_run.train`: the story is the same and every piece that can be is the same object
-(the factories, the `Run` lifecycle, the loss, the memory and its kernels):
+Read it beside `navrl.experiment.training.train` (the one loop of single runs): the story is the same and every
+piece that can be is the same object (the factories, the `Run` lifecycle, the loss, the memory and its kernels):
 
 * each run keeps its own env and in-process TorchRL `Collector` (seeded as its single run), its own
   `ReFERReplayBuffer` (sampler generator, reward scale, normaliser statistics, beta, c_max, far fraction), its

@@ -8,8 +8,8 @@ A training loop keeps the loop visible::
         collector.update_policy_weights_()
 
 :meth:`VRACERTrainer.train` is that loop for any TorchRL collector (e.g. ``recipes/pendulum_vracer.py``); the
-navigation runs write it out (``navrl.experiment.single_run``).  :func:`step_diagnostics` names what one step
-reports, for every loop alike (single runs, stacked runs, this generic loop).
+navigation runs write it out (``navrl.experiment.training``, through ``VRACERLearner``).  :func:`step_diagnostics`
+names what one step reports, for every loop alike (single runs, stacked runs, this generic loop).
 """
 
 from __future__ import annotations
