@@ -3,12 +3,17 @@
     python recipes/ablations.py list                                  # the ablations and what each changes
     OMP_NUM_THREADS=1 python recipes/ablations.py run flow_blind_paper   # 5 seeds -> results/ablations/<name>/
     python recipes/ablations.py table                                 # every finished ablation vs its baseline
+    python recipes/ablations.py wakes                                 # success against Re, the four swimmers
 
 `run` is `recipes/reproduce.py` on the ablation's swimmer with its change (extra arguments after `--` go to
 reproduce.py, e.g. `-- --resume` or `-- --processes 1`); the baseline of an ablation on task T is
 `results/study_<T>/`.  `table` writes `results/ablations/ablations.csv`, `summary.json` and
 `figures/ablation_curves.png`, and prints the table as Markdown.  A flow ablation (e.g. `flow_blind_tall_domain`)
 first generates its wake with our solver into `runs/wakes/` (resumable), then trains and evaluates on it.
+`wakes` gathers the wake's share (`navrl.studies.ablations.wake_share`: the Re = 100 and 200 ablations, the study,
+the Reynolds family's velocity results and `results/reynolds/middle_rows/`, the study's flow-blind and vorticity
+policies unchanged on the other wakes) into `results/ablations/wake_share.csv`, `.json` and
+`figures/wake_share.png`, and prints it as Markdown.
 """
 
 from __future__ import annotations
@@ -20,8 +25,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from navrl.studies.ablations import ABLATIONS, compare, evaluate_ablation, evaluation_curves
-from navrl.studies.figures import fig_ablation_curves
+from navrl.studies.ablations import ABLATIONS, WAKE_SHARE_RE, compare, evaluate_ablation, evaluation_curves, wake_share
+from navrl.studies.figures import fig_ablation_curves, fig_wake_share
+from navrl.studies.published_results import LABELS, PUBLISHED
 
 ROOT = Path(__file__).resolve().parents[1]
 #: where a flow ablation's wake is generated (git-ignored; regenerated on demand)
@@ -38,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("reproduce_args", nargs=argparse.REMAINDER, help="after --: more reproduce.py arguments")
     table = sub.add_parser("table", help="tabulate the finished ablations against their baselines")
     table.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
+    wakes = sub.add_parser("wakes", help="the wake's share: success against Re for the four swimmers")
+    wakes.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
     args = p.parse_args(argv)
 
     if args.command == "list":
@@ -60,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         print(" ".join(cmd[1:]), flush=True)
         return subprocess.run(cmd).returncode  # the study's own script, with this ablation's arguments
 
+    if args.command == "wakes":
+        return wake_table(args.results)
     out = args.results / "ablations"
     rows, panels = [], []
     for a in ABLATIONS.values():
@@ -94,6 +104,40 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['name']} | {r['what']} | {r['success_mean_percent']:.1f} ± {r['success_std_percent'] or 0:.1f} % "
               f"| {r['baseline_mean_percent']:.1f} ± {r['baseline_std_percent'] or 0:.1f} % | {diff} | {fall} |")
     print(f"wrote {out}/ablations.csv, summary.json, figures/ablation_curves.png")
+    return 0
+
+
+def wake_table(results: Path) -> int:
+    """Write and print the wake's share (`wake_share`): one line per swimmer and training, one column per Re."""
+    rows = wake_share(results)
+    if not any(r["trained_on"] == "same" and r["re"] != 400.0 for r in rows):
+        print(f"no Re = 100 or 200 ablation under {results}/ablations/ yet "
+              "(run one: python recipes/ablations.py run flow_blind_re100)")
+        return 1
+    out = results / "ablations"
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    fig_wake_share(rows).savefig(out / "figures" / "wake_share.png", dpi=110)
+    (out / "wake_share.json").write_text(json.dumps(rows, indent=2))
+    keys = ["swimmer", "trained_on", "re", "runs", "success_mean_percent", "success_std_percent", "per_seed_percent"]
+    with open(out / "wake_share.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=keys)
+        writer.writeheader()
+        writer.writerows({**r, "per_seed_percent": " ".join(f"{v:.2f}" for v in r["per_seed_percent"])}
+                         for r in rows)
+    how = {"none": "no training", "same": "trained on the wake it swims", "400": "trained at Re = 400",
+           "100+200+400": "trained on all three"}
+    print("| swimmer | training | " + " | ".join(f"Re = {re:g}" for re in WAKE_SHARE_RE) + " | published (Re = 400) |")
+    print("|---|---|" + "---|" * (len(WAKE_SHARE_RE) + 1))
+    for key in dict.fromkeys((r["swimmer"], r["trained_on"]) for r in rows):
+        cells = []
+        for re in WAKE_SHARE_RE:
+            r = next((r for r in rows if (r["swimmer"], r["trained_on"], r["re"]) == (*key, re)), None)
+            cells.append("" if r is None else f"{r['success_mean_percent']:.1f}" + (
+                f" ± {r['success_std_percent']:.1f}" if r["success_std_percent"] is not None else "") + " %")
+        m, s = PUBLISHED[key[0]]
+        print(f"| {LABELS.get(key[0], key[0])} | {how.get(key[1], key[1])} | " + " | ".join(cells) +
+              f" | {m:.1f} ± {s:.1f} % |")
+    print(f"wrote {out}/wake_share.csv, wake_share.json, figures/wake_share.png")
     return 0
 
 

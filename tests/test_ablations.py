@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from navrl.studies.ablations import ABLATIONS, compare
+from navrl.studies.ablations import ABLATIONS, compare, wake_share
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -158,3 +158,47 @@ def test_a_run_area_is_checked():
     assert task_of(VRACERConfig(task="published")).area == (-2.0, 14.0, -6.0, 6.0)
     with pytest.raises(ValueError, match="x_min x_max y_min y_max"):
         task_of(VRACERConfig(area=(0.0, 1.0)))
+
+
+def _naive(folder: Path, rate: float) -> None:
+    (folder / "summary.json").write_text(json.dumps({"naive": {"success_rate": rate}}))
+
+
+def test_the_wake_share_gathers_each_swimmer_on_each_wake(tmp_path):
+    """Success against Re from the study (Re = 400), the Re = 100 ablation and the Reynolds family's velocity table;
+    the Re = 400 policies' own row comes from the study, not again from the family's table."""
+    _study(tmp_path / "study_published", "flow_blind", [0.10, 0.30])
+    _naive(tmp_path / "study_published", 0.004)
+    _study(tmp_path / "ablations" / "flow_blind_re100", "flow_blind", [0.50, 0.70])
+    _naive(tmp_path / "ablations" / "flow_blind_re100", 0.02)
+    family = tmp_path / "reynolds" / "family"
+    family.mkdir(parents=True)
+    with open(family / "success_vs_re.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["swimmer", "seed", "trained_on_re", "re", "success_percent", "episodes", "flow"])
+        w.writerows([["velocity", 0, "400", 100.0, 30.0, 2500, "a"], ["velocity", 1, "400", 100.0, 40.0, 2500, "a"],
+                     ["velocity", 0, "400", 400.0, 99.0, 2500, "b"],  # the study's own row: read from the study
+                     ["velocity", 0, "400", 1000.0, 99.0, 2500, "c"],  # not a wake of the table
+                     ["velocity", 0, "100+200+400", 100.0, 90.0, 2500, "a"]])
+    rows = {(r["swimmer"], r["trained_on"], r["re"]): r for r in wake_share(tmp_path)}
+    assert rows[("flow_blind", "same", 100.0)]["success_mean_percent"] == pytest.approx(60.0)
+    assert rows[("flow_blind", "same", 400.0)]["per_seed_percent"] == pytest.approx([10.0, 30.0])
+    assert rows[("naive", "none", 100.0)]["success_mean_percent"] == pytest.approx(2.0)
+    assert rows[("naive", "none", 400.0)]["success_mean_percent"] == pytest.approx(0.4)
+    assert rows[("velocity", "400", 100.0)]["success_mean_percent"] == pytest.approx(35.0)
+    assert rows[("velocity", "same", 400.0)]["success_mean_percent"] == pytest.approx(100.0)  # the study's row
+    assert ("velocity", "400", 400.0) not in rows and ("velocity", "400", 1000.0) not in rows
+    assert rows[("velocity", "100+200+400", 100.0)]["runs"] == 1
+    done = _recipe("wakes", "--results", str(tmp_path))
+    assert done.returncode == 0, done.stderr[-2000:]
+    line = "| flow-blind | trained on the wake it swims | 60.0 ± 14.1 % |  | 20.0 ± 14.1 % | 39.4 ± 5.8 % |"
+    assert line in done.stdout
+    table = list(csv.DictReader(open(tmp_path / "ablations" / "wake_share.csv")))
+    assert len(table) == len(rows)
+    assert (tmp_path / "ablations" / "figures" / "wake_share.png").stat().st_size > 10_000
+
+
+def test_the_wake_share_says_when_nothing_is_there_yet(tmp_path):
+    _study(tmp_path / "study_published", "flow_blind", [0.10, 0.30])
+    done = _recipe("wakes", "--results", str(tmp_path))
+    assert done.returncode == 1 and "flow_blind_re100" in done.stdout

@@ -16,7 +16,8 @@ from pathlib import Path
 
 from .study import mean_std
 
-__all__ = ["ABLATIONS", "Ablation", "compare", "evaluate_ablation", "evaluation_curves", "peak_drop", "read_runs"]
+__all__ = ["ABLATIONS", "Ablation", "WAKE_SHARE_RE", "compare", "evaluate_ablation", "evaluation_curves", "peak_drop",
+           "read_runs", "wake_share"]
 
 
 @dataclass(frozen=True)
@@ -198,3 +199,72 @@ def peak_drop(curves: dict[str, list[tuple[int, float]]]) -> float | None:
     points (None without curves). A collapse like the letter-task flow-blind seed 0 (16.8 % → 7.8 %) shows here."""
     drops = [100 * (max(v for _, v in pts) - sorted(pts)[-1][1]) for pts in curves.values() if pts]
     return sum(drops) / len(drops) if drops else None
+
+
+#: the wakes of the wake's-share table (issue 29): the family's Re = 100 and 200, and the study's own Re = 400
+WAKE_SHARE_RE = (100.0, 200.0, 400.0)
+#: the swimmers trained on each wake (the Re = 100 and 200 ablations); the velocity swimmer's Re results are the
+#: Reynolds family's (trained at Re = 400, and on the mixture of the three wakes)
+_WAKE_SHARE_TRAINED = ("flow_blind", "vorticity")
+
+
+def _success_csv(path: Path) -> list[dict]:
+    """The rows of a `reynolds_family.py evaluate` table (``success_vs_re.csv``; success in percent)."""
+    if not Path(path).exists():
+        return []
+    with open(path) as fh:
+        return [{"swimmer": r["swimmer"], "seed": r["seed"], "trained_on": r["trained_on_re"], "re": float(r["re"]),
+                 "percent": float(r["success_percent"])} for r in csv.DictReader(fh)]
+
+
+def wake_share(results: Path) -> list[dict]:
+    """Success against the wake's Re for the four swimmers (issue 29's wake's share), from committed results only.
+
+    One row per (swimmer, how it was trained, Re swum through) with the per-seed success in percent and its mean ±
+    std: ``trained_on`` is ``"same"`` for a policy trained and evaluated on the same wake (the study at Re = 400,
+    the ``<swimmer>_re<Re>`` ablations at 100 and 200), ``"400"`` for the study's Re = 400 policies swum through
+    another wake unchanged, ``"100+200+400"`` for the velocity swimmers trained on the mixture, ``"none"`` for the
+    naive swimmer (its one deterministic evaluation per wake, 12,500 episodes, from each study's summary). Sources:
+    ``results/study_published/``, ``results/ablations/<swimmer>_re<Re>/``, ``results/reynolds/family/`` (velocity)
+    and ``results/reynolds/middle_rows/`` (the flow-blind and vorticity Re = 400 policies on the other wakes, when
+    evaluated). Rows whose source is not there yet are left out."""
+    import json
+
+    results = Path(results)
+    study = results / "study_published"
+    groups: dict[tuple[str, str, float], list[float]] = {}
+    naive: dict[float, float] = {}
+
+    def add(swimmer: str, trained_on: str, re: float, values: list[float]) -> None:
+        if values:
+            groups.setdefault((swimmer, trained_on, float(re)), []).extend(values)
+
+    for swimmer in (*_WAKE_SHARE_TRAINED, "velocity"):
+        if (study / "runs.csv").exists():
+            add(swimmer, "same", 400.0, [100 * float(r["success_rate"]) for r in read_runs(study, swimmer)])
+    if (study / "summary.json").exists():
+        naive[400.0] = 100 * json.loads((study / "summary.json").read_text())["naive"]["success_rate"]
+    for re in WAKE_SHARE_RE:
+        if re == 400.0:
+            continue
+        for swimmer in _WAKE_SHARE_TRAINED:
+            folder = results / "ablations" / f"{swimmer}_re{re:g}"
+            if not (folder / "runs.csv").exists():
+                continue
+            add(swimmer, "same", re, [100 * float(r["success_rate"]) for r in read_runs(folder, swimmer)])
+            if re not in naive and (folder / "summary.json").exists():
+                naive[re] = 100 * json.loads((folder / "summary.json").read_text())["naive"]["success_rate"]
+    for source in (results / "reynolds" / "family", results / "reynolds" / "middle_rows"):
+        for r in _success_csv(source / "success_vs_re.csv"):
+            if r["re"] not in WAKE_SHARE_RE or (r["trained_on"] == "400" and r["re"] == 400.0):
+                continue  # another wake, or the study's own row (read from the study itself above)
+            add(r["swimmer"], r["trained_on"], r["re"], [r["percent"]])
+    rows = [{"swimmer": "naive", "trained_on": "none", "re": re, "runs": 1, "per_seed_percent": [v],
+             "success_mean_percent": v, "success_std_percent": None} for re, v in sorted(naive.items())]
+    for (swimmer, trained_on, re), values in groups.items():
+        m, s = mean_std(values)
+        rows.append({"swimmer": swimmer, "trained_on": trained_on, "re": re, "runs": len(values),
+                     "per_seed_percent": values, "success_mean_percent": m, "success_std_percent": s})
+    order = {"naive": 0, "flow_blind": 1, "vorticity": 2, "velocity": 3}
+    trained = {"none": 0, "same": 1, "400": 2, "100+200+400": 3}
+    return sorted(rows, key=lambda r: (order.get(r["swimmer"], 9), trained.get(r["trained_on"], 9), r["re"]))

@@ -357,6 +357,43 @@ def fig_ablation_curves(panels: list[tuple[dict, dict, dict]]) -> Figure:
     return fig
 
 
+def fig_wake_share(rows: list[dict]) -> Figure:
+    """Success against the wake's Re for the four swimmers (`navrl.studies.ablations.wake_share`): one colour per
+    swimmer; solid, trained on the wake swum through; dashed, the Re = 400 policies unchanged; dotted, velocity
+    swimmers trained on the three wakes at once; seeds as dots, mean ± std as bars; the published Re = 400 values as
+    stars."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.8, 4.4))
+    colors = dict(zip(("naive", "flow_blind", "vorticity", "velocity"), plt.get_cmap("tab10").colors, strict=False))
+    styles = {"none": ("-", "no training"), "same": ("-", "trained on it"), "400": ("--", "trained at Re = 400"),
+              "100+200+400": (":", "trained on all three")}
+    for key in dict.fromkeys((r["swimmer"], r["trained_on"]) for r in rows):
+        mine = sorted((r for r in rows if (r["swimmer"], r["trained_on"]) == key), key=lambda r: r["re"])
+        swimmer, trained_on = key
+        ls, how = styles.get(trained_on, ("-.", trained_on))
+        c = colors.get(swimmer, "k")
+        for r in mine:
+            ax.plot([r["re"]] * len(r["per_seed_percent"]), r["per_seed_percent"], ".", color=c, alpha=0.35, ms=4)
+        if trained_on == "400":  # the Re = 400 policies' curve runs through their own wake's point
+            mine += [r for r in rows if (r["swimmer"], r["trained_on"], r["re"]) == (swimmer, "same", 400.0)]
+        ax.errorbar([r["re"] for r in mine], [r["success_mean_percent"] for r in mine],
+                    yerr=[r["success_std_percent"] or 0 for r in mine], fmt="o", ls=ls, color=c, capsize=3, ms=4,
+                    label=f"{LABELS.get(swimmer, swimmer)}, {how}")
+    for swimmer, (m, s) in PUBLISHED.items():
+        ax.errorbar([400 * 1.06], [m], yerr=[s], fmt="*", color=colors.get(swimmer, "k"), ms=9, capsize=3,
+                    label="published (Re = 400)" if swimmer == "naive" else None)
+    res = sorted({r["re"] for r in rows})
+    ax.set_xscale("log")
+    ax.minorticks_off()
+    ax.set_xticks(res, [f"{re:g}" for re in res])
+    ax.set_xlabel("Reynolds number of the wake swum through")
+    ax.set_ylabel("deterministic success (%)")
+    ax.set_ylim(0, 101)
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def fig_noise_robustness(summary: list[dict], title: str = "") -> Figure:
     """Success against sensor-noise level σ (`navrl.studies.noise`): per swimmer the 5-seed mean ± std as a line
     and band, each seed thin; σ on a symlog axis so σ = 0 shows."""
