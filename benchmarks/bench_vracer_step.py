@@ -3,7 +3,8 @@
 The full step is: sample B distinct steps from a full 2^18-step memory, gather them with their current Retrace
 targets, forward, surrogate loss, backward, Adam, then the in-place buffer update (rho, V, far-policy count,
 beta, c_max, Retrace coefficients and block summaries of the sampled episodes), i.e. ``VRACERTrainer.step``.
-Variants (eager / fused Adam / compiled loss / compiled buffer kernels / compiled Adam) are timed interleaved,
+Variants (eager / fused Adam / compiled loss / compiled buffer kernels / compiled Adam / the fused step of
+`navrl.vracer.fused_step`, what a run with ``compile=True`` takes) are timed interleaved,
 best of several rounds, so that a loaded machine biases them alike.  Also timed: the per-step Retrace
 recompute of the sampled episodes done literally (padded backward scan over their prefixes), for comparison
 with the blocked solver the memory uses.
@@ -53,7 +54,7 @@ def synthetic_batch(n_envs: int, steps: int, episode_steps: int, obs_dim: int, a
     )
 
 
-def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str):
+def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fused: bool = False):
     ac = make_actor_critic(args.obs_dim, args.action_dim, activation=args.activation)
     buffer = ReFERReplayBuffer(args.memory, batch_size=args.batch, max_episode_steps=args.episode_steps,
                                value_network=ac.value, obs_normalizer=ac.net.normalizer, compile=compile_buffer)
@@ -64,7 +65,7 @@ def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str):
     optimizer = torch.optim.Adam(ac.net.parameters(), lr=lr, fused=adam == "fused")
     if adam == "compiled":
         optimizer.step = torch.compile(optimizer.step)
-    trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0)
+    trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0, fused=fused)
     return trainer.step
 
 
@@ -158,6 +159,7 @@ def main(argv=None):
             "V-RACER compiled loss, fused Adam": make_full_step(args, True, False, "fused"),
             "V-RACER compiled loss+buffer, fused Adam": make_full_step(args, True, True, "fused"),
             "V-RACER compiled loss+buffer+Adam": make_full_step(args, True, True, "compiled"),
+            "V-RACER fused: gather..Adam one graph (runs' default)": make_full_step(args, True, True, "fused", True),
         }
         for fn in variants.values():
             for _ in range(3):

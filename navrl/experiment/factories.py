@@ -56,13 +56,15 @@ def make_buffer(cfg: VRACERConfig, task: NavigationConfig, value_network, obs_no
 
 
 def make_learner(cfg: VRACERConfig, task: NavigationConfig) -> tuple[ActorCritic, VRACERTrainer]:
-    """A single run's network and learner: memory, loss, fused Adam (~30 % faster on CPU), F, N_min and A."""
+    """A single run's network and learner: memory, loss, fused Adam (~30 % faster on CPU), F, N_min and A; with
+    ``cfg.compile`` on the CPU, each step is one compiled graph (`navrl.vracer.fused_step`)."""
     ac = make_network(cfg)
     buffer = make_buffer(cfg, task, ac.value, ac.net.normalizer)
     loss = VRACERLoss(ac.module, kl_direction=cfg.kl_direction, compile=cfg.compile)
     optimizer = torch.optim.Adam(ac.net.parameters(), lr=cfg.lr, fused=True)
     trainer = VRACERTrainer(buffer, loss, optimizer, frames_per_gradient_step=cfg.frames_per_gradient_step,
-                            warmup_frames=cfg.warmup_frames, lr_anneal=cfg.anneal, on_nonfinite=cfg.on_nonfinite)
+                            warmup_frames=cfg.warmup_frames, lr_anneal=cfg.anneal, on_nonfinite=cfg.on_nonfinite,
+                            fused=cfg.compile and torch.device(cfg.device).type == "cpu")
     return ac, trainer
 
 

@@ -66,6 +66,7 @@ def update_replayed_slots(
     runs: int = 1,
     row_base: Tensor | None = None,
     table_base: Tensor | None = None,
+    apply: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Post-step update of distinct sampled slots (one compilable graph, all writes in place).
 
@@ -77,14 +78,21 @@ def update_replayed_slots(
     (first steps of episodes write into the scratch sink instead).  ``size`` is one memory's ring size;
     ``row_base``/``table_base`` as in :func:`gather_minibatch`.  Stacked runs call it once for all their memories
     (:class:`~navrl.vracer.arena.MemoryArena`), element by element what each memory's own call computes.
+    ``apply`` (a bool scalar tensor): where False, every write stores what was there, the far count changes by 0 and
+    no truncated end is reported, so that a graph that may discard its step needs no branch
+    (`navrl.vracer.fused_step`); None: always written.
     """
     flat = index if row_base is None else index + row_base
     old_rho = replay[flat, _RHO]
     far_new = (rho > c_max[..., 0]) | (rho < c_max[..., 1])
     far_old = (old_rho > c_max[..., 0]) | (old_rho < c_max[..., 1])
     far_delta = far_new.view(runs, -1).sum(-1) - far_old.view(runs, -1).sum(-1)
+    fields = torch.stack([rho, value, target], -1)
+    if apply is not None:
+        fields = torch.where(apply, fields, replay[flat])
+        far_delta = far_delta * apply
     # index_put_ rather than index_copy_: inductor keeps it in place (index_copy_ made it copy the whole tensor)
-    replay.index_put_((flat,), torch.stack([rho, value, target], -1))
+    replay.index_put_((flat,), fields)
     flags = row_flags[flat]
     previous = torch.remainder(index - 1, size)
     rho_bar = rho.clamp(max=1.0)
@@ -92,9 +100,14 @@ def update_replayed_slots(
     a = torch.addcmul(rows[prev_rows, reward_col] * reward_scale, 1.0 - rho_bar, value, value=gamma)
     b = gamma * rho_bar
     slots = torch.where((flags & _FIRST) != 0, sink, previous)
-    table.index_put_((slots if table_base is None else slots + table_base,), torch.stack([a, b], -1))
+    table_slots = slots if table_base is None else slots + table_base
+    coefficients = torch.stack([a, b], -1)
+    if apply is not None:
+        coefficients = torch.where(apply, coefficients, table[table_slots])
+    table.index_put_((table_slots,), coefficients)
     refresh_blocks_(table, torch.div(slots, offsets.shape[0], rounding_mode="floor"), offsets, layout, table_base)
-    return far_delta, (flags & _TRUNCATED) != 0
+    truncated = (flags & _TRUNCATED) != 0
+    return far_delta, truncated if apply is None else truncated & apply
 
 
 def _gather_one(rows: Tensor, table: Tensor, index: Tensor, offsets: Tensor, follow: Tensor, identity: int
@@ -243,6 +256,12 @@ class EpisodeStorage(Storage):
             },
             batch_size=[n],
         )
+
+    def gather_inputs(self) -> tuple[Tensor, Tensor, Tensor, Tensor, int]:
+        """What :func:`gather_minibatch` reads for this memory: ``(rows, table, offsets, follow, identity)`` (for a
+        caller that gathers inside its own graph, `navrl.vracer.fused_step`; read only)."""
+        rec = self.recurrence
+        return self._rows, rec.table, rec.offsets, rec.follow, rec.identity
 
     def contains(self, item) -> bool:
         offset = (torch.as_tensor(item) - self._head) % self.size
@@ -399,14 +418,25 @@ class EpisodeStorage(Storage):
         """Store the ``rho``, ``V`` (and the target used) of distinct sampled slots, update the far count and the
         Retrace coefficients of the preceding steps.  Returns the sampled slots that end a truncated episode."""
         dtype, device = self._replay.dtype, self._replay.device
-        rec = self.recurrence
+        memory, settings = self.replay_update_inputs()
         far_delta, truncated = self._replay_update(
-            self._replay, self._rows, self._row_flags, rec.table, index,
-            importance_weight.reshape(-1).to(device, dtype), state_value.reshape(-1).to(device, dtype),
-            target.reshape(-1).to(device, dtype),
-            self._c_max_t, self._reward_scale_t, self.gamma, rec.offsets, self._reward_col, rec.sink, rec.layout,
-            self.size,
+            *memory, index, importance_weight.reshape(-1).to(device, dtype), state_value.reshape(-1).to(device, dtype),
+            target.reshape(-1).to(device, dtype), *settings,
         )
+        return self.replay_written(index, far_delta, truncated)
+
+    def replay_update_inputs(self) -> tuple[tuple[Tensor, ...], tuple]:
+        """The arguments of :func:`update_replayed_slots` around ``(index, rho, value, target)``: the memory's
+        tensors (written in place) and its settings, for a caller that updates inside its own graph
+        (`navrl.vracer.fused_step`), which then hands the kernel's outputs to :meth:`replay_written`."""
+        rec = self.recurrence
+        return ((self._replay, self._rows, self._row_flags, rec.table),
+                (self._c_max_t, self._reward_scale_t, self.gamma, rec.offsets, self._reward_col, rec.sink, rec.layout,
+                 self.size))
+
+    def replay_written(self, index: Tensor, far_delta: Tensor, truncated: Tensor) -> Tensor:
+        """After :func:`update_replayed_slots` wrote slots ``index``: count the far-policy change; returns the
+        sampled slots that end a truncated episode (their ``V(s_T)`` is refreshed next)."""
         self._far_count += int(far_delta)
         return index[truncated]
 

@@ -104,6 +104,9 @@ class VRACERTrainer:
         on_nonfinite: a step whose loss or gradient is not finite is not applied (no Adam step, no memory update);
             ``"stop"`` raises :class:`NonFiniteError`, ``"skip"`` drops that minibatch and counts it in
             ``skipped_steps``.
+        fused: take each step as :class:`~navrl.vracer.fused_step.FusedVRACERStep` (gather, loss, gradient, finite
+            check and Adam in one compiled graph; needs ``torch.optim.Adam`` and the network on the memory's
+            device, the CPU): the same step, ~2x fewer seconds.  False: the eager step below, the reference.
     """
 
     def __init__(
@@ -116,6 +119,7 @@ class VRACERTrainer:
         warmup_frames: int = 10_000,
         lr_anneal: float = 5e-7,
         on_nonfinite: str = "stop",
+        fused: bool = False,
     ):
         if on_nonfinite not in NON_FINITE_ACTIONS:
             raise ValueError(f"on_nonfinite must be one of {NON_FINITE_ACTIONS}, got {on_nonfinite!r}")
@@ -128,6 +132,11 @@ class VRACERTrainer:
         self.base_lr = [float(group["lr"]) for group in optimizer.param_groups]
         self.frames = 0
         self.steps_done = 0  # gradient steps taken by this trainer since training started
+        self._fused = None
+        if fused:
+            from navrl.vracer.fused_step import FusedVRACERStep
+
+            self._fused = FusedVRACERStep(loss, buffer, optimizer)
 
     # -- the two calls of the loop --------------------------------------------------------------------------
     def observe(self, data: TensorDictBase) -> int:
@@ -136,9 +145,12 @@ class VRACERTrainer:
                                           self.frames_per_gradient_step)
         return owed
 
-    def step(self) -> TensorDictBase:
-        """One gradient step; returns the loss TensorDict (losses and diagnostics)."""
+    def step(self) -> TensorDictBase | dict[str, torch.Tensor]:
+        """One gradient step; returns the loss's outputs (losses and diagnostics: a TensorDict, or a dict of the
+        same keys from the fused step)."""
         k = self.buffer.gradient_steps
+        if self._fused is not None:
+            return self._fused_step(k)
         for group, lr in zip(self.optimizer.param_groups, self.base_lr, strict=True):
             if isinstance(group["lr"], torch.Tensor):  # tensor lr: no recompilation of a compiled optimizer step
                 group["lr"].fill_(annealed(lr, k, self.lr_anneal))
@@ -160,6 +172,17 @@ class VRACERTrainer:
             return out
         self.optimizer.step()
         self.buffer.update_replayed(sample)
+        self.steps_done += 1
+        return out
+
+    def _fused_step(self, k: int) -> dict[str, torch.Tensor]:
+        """:meth:`step` as one compiled graph (`FusedVRACERStep`), with the same non-finite rules."""
+        finite, out = self._fused.step(annealed(self.base_lr[0], k, self.lr_anneal))
+        if not finite:
+            total = out["loss_policy"] + out["loss_value"] + out["loss_kl"]
+            if self.on_nonfinite == "stop":
+                raise NonFiniteError("loss" if not torch.isfinite(total) else "gradient", k)
+            self.skipped_steps += 1
         self.steps_done += 1
         return out
 

@@ -1,0 +1,152 @@
+"""The fused V-RACER step (gather to Adam in one graph) is the eager step: same slots, losses, weights, Adam state,
+memory and ReF-ER schedule, to float rounding; the same non-finite rules; checkpoints that either path resumes."""
+
+import io
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from navrl.vracer.learner import NonFiniteError, VRACERTrainer
+from navrl.vracer.loss import VRACERLoss
+from navrl.vracer.networks import make_actor_critic
+from navrl.vracer.replay import ReFERReplayBuffer
+
+#: how far the two paths may drift apart over the steps below: each step's arithmetic is the same, but the two
+#: associate sums differently (float32 rounding, ~1e-7 relative per op; torch's fused Adam kernel against its
+#: formula in torch ops): the weights differ by ~1.5e-6 of their largest after 40 steps (measured), and rho
+#: (an exponential of a log-density difference) amplifies that.  A wrong slot, lr or update is off by far more.
+RTOL, ATOL = 1e-3, 1e-5
+#: the losses are minibatch means of per-sample terms of order 1 and either sign, so that a 1e-6 relative change of
+#: the weights moves a mean near zero by ~1e-5 absolute: their tolerance is absolute, on the scale of the terms
+LOSS_ATOL = 1e-4
+
+
+def _episodes(n_envs=8, steps=120, episode=40, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(steps).expand(n_envs, steps)
+    ids = torch.arange(n_envs).unsqueeze(-1) * 10 + t // episode
+    done = ((t + 1) % episode == 0).unsqueeze(-1)
+    odd = (ids % 2 == 1).unsqueeze(-1)
+    return TensorDict({
+        "observation": torch.randn(n_envs, steps, 4, generator=g), "action": torch.randn(n_envs, steps, 1, generator=g),
+        "loc": 0.3 * torch.randn(n_envs, steps, 1, generator=g),
+        "scale": torch.rand(n_envs, steps, 1, generator=g) + 0.3,
+        ("next", "reward"): torch.randn(n_envs, steps, 1, generator=g), ("next", "done"): done,
+        ("next", "terminated"): done & ~odd, ("next", "truncated"): done & odd,
+        ("next", "observation"): torch.randn(n_envs, steps, 4, generator=g),
+        ("collector", "traj_ids"): ids}, [n_envs, steps])
+
+
+def _trainer(fused: bool, compile_graph: bool = True, on_nonfinite: str = "stop") -> VRACERTrainer:
+    torch.manual_seed(3)
+    ac = make_actor_critic(4, 1, output_init_scale=1.0)
+    buffer = ReFERReplayBuffer(800, batch_size=32, max_episode_steps=40, block_size=8, seed=5, compile=False,
+                               full_recompute_interval=15, far_recount_interval=7, value_network=ac.value,
+                               obs_normalizer=ac.net.normalizer, eta=1e-2)
+    buffer.extend(_episodes())
+    loss = VRACERLoss(ac.module)
+    optimizer = torch.optim.Adam(ac.net.parameters(), lr=1e-3, fused=True)
+    trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0, lr_anneal=1e-2, on_nonfinite=on_nonfinite,
+                            fused=False)
+    if fused:
+        from navrl.vracer.fused_step import FusedVRACERStep
+
+        trainer._fused = FusedVRACERStep(loss, buffer, optimizer, compile=compile_graph)
+    return trainer
+
+
+def _assert_same(a: VRACERTrainer, b: VRACERTrainer) -> None:
+    for (name, p), q in zip(a.loss.actor_critic.named_parameters(), b.loss.actor_critic.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=RTOL, atol=ATOL, msg=lambda m, name=name: f"{name}: {m}")
+        sa, sb = a.optimizer.state[p], b.optimizer.state[q]
+        assert float(sa["step"]) == float(sb["step"])
+        for key in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(sa[key], sb[key], rtol=RTOL, atol=ATOL)
+    sa, sb = a.buffer.storage, b.buffer.storage
+    slots = sa.live_slots()
+    for key, value in sa.replay_fields(slots).items():
+        torch.testing.assert_close(value, sb.replay_fields(slots)[key], rtol=RTOL, atol=ATOL)
+    assert a.buffer.gradient_steps == b.buffer.gradient_steps
+    assert a.buffer.beta == pytest.approx(b.buffer.beta, rel=1e-6) and sa.far_count == sb.far_count
+    assert a.optimizer.param_groups[0]["lr"] == pytest.approx(b.optimizer.param_groups[0]["lr"], rel=1e-7)
+
+
+@pytest.mark.parametrize("compile_graph", [False, pytest.param(True, marks=[pytest.mark.slow, pytest.mark.inductor])])
+@pytest.mark.numerics
+def test_the_fused_step_is_the_eager_step(one_thread, compile_graph):
+    eager, fused = _trainer(False), _trainer(True, compile_graph)
+    for step in range(40):  # past two full recomputes (every 15 steps) and five far recounts
+        e, f = eager.step(), fused.step()
+        for key in ("loss_policy", "loss_value", "loss_kl", "importance_weight", "far_fraction", "kl", "value_error",
+                    "policy_scale", "beta", "c_max"):
+            torch.testing.assert_close(f[key], e[key].reshape(f[key].shape), rtol=RTOL, atol=LOSS_ATOL,
+                                       msg=lambda m, key=key, step=step: f"step {step}, {key}: {m}")
+    _assert_same(eager, fused)
+    assert fused.steps_done == eager.steps_done == 40
+    assert fused.diagnostics(f).keys() == eager.diagnostics(e).keys()
+
+
+def _through_a_file(state: dict) -> dict:
+    """A checkpoint as a resumed run reads it (an optimizer's load_state_dict would share the tensors otherwise)."""
+    f = io.BytesIO()
+    torch.save(state, f)
+    f.seek(0)
+    return torch.load(f, weights_only=False)
+
+
+@pytest.mark.numerics
+def test_a_fused_run_resumes_eager_and_back(one_thread):
+    """The fused step keeps torch's Adam state in the optimizer, so checkpoints are the eager step's."""
+    fused = _trainer(True, compile_graph=False)
+    for _ in range(10):
+        fused.step()
+    eager = _trainer(False)
+    eager.load_state_dict(_through_a_file(fused.state_dict()))
+    again = _trainer(True, compile_graph=False)
+    again.load_state_dict(_through_a_file(eager.state_dict()))
+    for _ in range(5):
+        eager.step(), again.step()
+    _assert_same(eager, again)
+
+
+@pytest.mark.parametrize("on_nonfinite", ["stop", "skip"])
+def test_a_non_finite_fused_step_applies_nothing(one_thread, on_nonfinite):
+    trainer = _trainer(True, compile_graph=False, on_nonfinite=on_nonfinite)
+    trainer.step()
+    with torch.no_grad():
+        trainer.loss.actor_critic.head.weight[0, 0] = float("nan")
+    params = [p.detach().clone() for p in trainer.loss.actor_critic.parameters()]
+    state = [{k: v.clone() for k, v in trainer.optimizer.state[p].items()}
+             for p in trainer.loss.actor_critic.parameters()]
+    replay = trainer.buffer.storage.replay_fields(trainer.buffer.storage.live_slots())
+    steps = trainer.buffer.gradient_steps
+    if on_nonfinite == "stop":
+        with pytest.raises(NonFiniteError, match="non-finite loss at gradient step 1"):
+            trainer.step()
+    else:
+        trainer.step()
+        assert trainer.skipped_steps == 1 and trainer.steps_done == 2
+    for p, before, s in zip(trainer.loss.actor_critic.parameters(), params, state, strict=True):
+        torch.testing.assert_close(p.detach(), before, equal_nan=True, rtol=0, atol=0)
+        for key, value in trainer.optimizer.state[p].items():
+            torch.testing.assert_close(value, s[key], equal_nan=True, rtol=0, atol=0)
+    after = trainer.buffer.storage.replay_fields(trainer.buffer.storage.live_slots())
+    for key in replay:
+        torch.testing.assert_close(after[key], replay[key], equal_nan=True, rtol=0, atol=0)
+    assert trainer.buffer.gradient_steps == steps  # no ReF-ER update either
+
+
+def test_the_fused_step_refuses_what_it_cannot_run():
+    from navrl.vracer.fused_step import FusedVRACERStep
+
+    trainer = _trainer(False)
+    sgd = torch.optim.SGD(trainer.loss.actor_critic.parameters(), lr=0.1)
+    with pytest.raises(ValueError, match="torch.optim.Adam"):
+        FusedVRACERStep(trainer.loss, trainer.buffer, sgd)
+    decay = torch.optim.Adam(trainer.loss.actor_critic.parameters(), lr=0.1, weight_decay=0.1)
+    with pytest.raises(ValueError, match="weight_decay"):
+        FusedVRACERStep(trainer.loss, trainer.buffer, decay)
+    partial = torch.optim.Adam(list(trainer.loss.actor_critic.parameters())[:2], lr=0.1)
+    with pytest.raises(ValueError, match="exactly the loss network's parameters"):
+        FusedVRACERStep(trainer.loss, trainer.buffer, partial)
