@@ -45,7 +45,7 @@ from navrl.experiment.config import VRACERConfig, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.schedule import plan_processes, train_in_processes
 from navrl.experiment.single_run import train
-from navrl.experiment.stacked_runs import MultiRunTrainer, train_many
+from navrl.experiment.stacked_runs import StackedVRACERGroup, train_many
 from navrl.vracer.episode_storage import gather_minibatch, update_replayed_slots
 from navrl.vracer.learner import VRACERTrainer
 from navrl.vracer.loss import vracer_core
@@ -59,23 +59,30 @@ def base_config(args, **overrides) -> VRACERConfig:
 
 
 # ------------------------------------------------------------------------------------------------ 1. learner
+def warm(cfg: VRACERConfig, policy, observe) -> None:
+    """Collect with `policy` (the run's own collector and seed) until `observe(batch)` says steps are owed."""
+    collector = make_collector(cfg, policy, seed=cfg.seed)
+    for data in collector:
+        if observe(data):
+            break
+    collector.shutdown()
+
+
 def single_learner(cfg: VRACERConfig) -> VRACERTrainer:
     """The learner `train(cfg)` builds (`make_learner`), its memory warmed to N_min."""
     ac, trainer = make_learner(cfg, task_of(cfg))
-    collector = make_collector(cfg, ac.policy, seed=cfg.seed)
-    for data in collector:
-        if trainer.observe(data):
-            break
-    collector.shutdown()
+    warm(cfg, ac.policy, trainer.observe)
     return trainer
 
 
-def stacked_learner(configs: list[VRACERConfig]) -> MultiRunTrainer:
-    """A `MultiRunTrainer` whose memories are warmed to N_min (collection only, no steps)."""
-    trainer = MultiRunTrainer(configs, progress=False)
-    while min(r.owed for r in trainer.runs) == 0:
-        trainer.collect()
-    return trainer
+def stacked_learner(configs: list[VRACERConfig]) -> StackedVRACERGroup:
+    """The learners of `train_many(configs)` (`StackedVRACERGroup`), each run's memory warmed to N_min by its own
+    collector in its own RNG stream (collection only, no steps)."""
+    group = StackedVRACERGroup(configs, task_of(configs[0]))
+    for k, (cfg, member) in enumerate(zip(configs, group.members, strict=True)):
+        with group.rng(k):
+            warm(cfg, member.policy, member.observe)
+    return group
 
 
 def time_calls(fn, n: int, warmup: int) -> float:
@@ -187,7 +194,7 @@ def baddbmm_core(batched_net, params, buffers, observation, action, behavior_loc
             t["error"].square().mean(-1), scale.detach().flatten(1).mean(-1))
 
 
-def bench_variants(args, st: MultiRunTrainer, k: int) -> dict:
+def bench_variants(args, st: StackedVRACERGroup, k: int) -> dict:
     """Swap pieces of one warmed stacked learner and time each (best of rounds, interleaved)."""
     if args.sensors not in ("velocity", "vorticity", "flow_blind") or VRACERConfig().activation != "softsign":
         return {}

@@ -9,7 +9,7 @@ best of several rounds, so that a loaded machine biases them alike.  Also timed:
 recompute of the sampled episodes done literally (padded backward scan over their prefixes), for comparison
 with the blocked solver the memory uses.
 
-    python benchmarks/bench_vracer_step.py [--threads 1] [--episode-steps 400] [--activation tanh]
+    python benchmarks/bench_vracer_step.py [--threads 1] [--episode-steps 400] [--activation tanh] [--profile 300]
 """
 
 from __future__ import annotations
@@ -141,6 +141,9 @@ def main(argv=None):
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--iters", type=int, default=100)
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile variants")
+    parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
+                        help="also profile STEPS steps of the previous default and of the fused step (torch.profiler, "
+                             "self CPU time per op, top 15 each)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -173,6 +176,16 @@ def main(argv=None):
     for name, seconds in best.items():
         print(f"{name:58s} {1 / seconds:9.0f} {1e3 * seconds:8.3f} {seconds / floor:12.2f}")
     print(f"load average after: {os.getloadavg()[0]:.2f}")
+    if args.profile and not args.no_compile:
+        from torch.profiler import ProfilerActivity, profile
+
+        for name in ("V-RACER compiled loss+buffer, fused Adam",
+                     "V-RACER fused: gather..Adam one graph (runs' default)"):
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                for _ in range(args.profile):
+                    fns[name]()
+            print(f"\n{name}: {args.profile} steps, self CPU time per op (per step: divide by {args.profile})")
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
 
 
 if __name__ == "__main__":

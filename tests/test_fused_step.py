@@ -5,7 +5,7 @@ import io
 
 import pytest
 import torch
-from tensordict import TensorDict
+from synthetic_episodes import episodes  # tests/ is on sys.path (pytest prepends it)
 
 from navrl.vracer.learner import NonFiniteError, VRACERTrainer
 from navrl.vracer.loss import VRACERLoss
@@ -22,29 +22,13 @@ RTOL, ATOL = 1e-3, 1e-5
 LOSS_ATOL = 1e-4
 
 
-def _episodes(n_envs=8, steps=120, episode=40, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    t = torch.arange(steps).expand(n_envs, steps)
-    ids = torch.arange(n_envs).unsqueeze(-1) * 10 + t // episode
-    done = ((t + 1) % episode == 0).unsqueeze(-1)
-    odd = (ids % 2 == 1).unsqueeze(-1)
-    return TensorDict({
-        "observation": torch.randn(n_envs, steps, 4, generator=g), "action": torch.randn(n_envs, steps, 1, generator=g),
-        "loc": 0.3 * torch.randn(n_envs, steps, 1, generator=g),
-        "scale": torch.rand(n_envs, steps, 1, generator=g) + 0.3,
-        ("next", "reward"): torch.randn(n_envs, steps, 1, generator=g), ("next", "done"): done,
-        ("next", "terminated"): done & ~odd, ("next", "truncated"): done & odd,
-        ("next", "observation"): torch.randn(n_envs, steps, 4, generator=g),
-        ("collector", "traj_ids"): ids}, [n_envs, steps])
-
-
 def _trainer(fused: bool, compile_graph: bool = True, on_nonfinite: str = "stop") -> VRACERTrainer:
     torch.manual_seed(3)
     ac = make_actor_critic(4, 1, output_init_scale=1.0)
     buffer = ReFERReplayBuffer(800, batch_size=32, max_episode_steps=40, block_size=8, seed=5, compile=False,
                                full_recompute_interval=15, far_recount_interval=7, value_network=ac.value,
                                obs_normalizer=ac.net.normalizer, eta=1e-2)
-    buffer.extend(_episodes())
+    buffer.extend(episodes(n_envs=8, steps=120, episode=40, obs_dim=4, behaviour=True))
     loss = VRACERLoss(ac.module)
     optimizer = torch.optim.Adam(ac.net.parameters(), lr=1e-3, fused=True)
     trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0, lr_anneal=1e-2, on_nonfinite=on_nonfinite,

@@ -30,9 +30,10 @@ import torch
 from tensordict import TensorDict
 
 from navrl.experiment.checkpoint import load_checkpoint
-from navrl.experiment.config import VRACERConfig
+from navrl.experiment.config import VRACERConfig, task_of
+from navrl.experiment.factories import make_vracer_learner
 from navrl.experiment.single_run import train
-from navrl.experiment.stacked_runs import MultiRunTrainer, check_stackable, train_many
+from navrl.experiment.stacked_runs import StackedVRACERGroup, check_stackable, train_many
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import ActorCriticNet
 from navrl.vracer.stacked_adam import StackedAdam
@@ -165,11 +166,15 @@ def test_a_resumed_run_drops_the_episodes_in_flight(tmp_path):
     saved = load_checkpoint(tmp_path / cfg.run_name / "checkpoint.pt", kind="training")
     assert len(saved["learner"]["buffer"]["_writer"]["staging"]) > 0  # the checkpoint has episodes in flight
     resumed = dataclasses.replace(cfg, episodes=200, resume=True)
-    trainer = MultiRunTrainer([resumed])
+    group = StackedVRACERGroup([resumed], task_of(resumed))
     try:
-        assert trainer.runs[0].buffer.writer.staged_steps == 0
+        group.members[0].load(saved)
+        assert group.members[0].buffer.writer.staged_steps == 0
     finally:
-        trainer.close()
+        group.close()
+    single = make_vracer_learner(resumed, task_of(resumed))
+    single.load(saved)
+    assert single.trainer.buffer.writer.staged_steps == 0
     summary = train(resumed)
     assert summary["resumes"] == 1 and summary["episodes"] >= 200
 

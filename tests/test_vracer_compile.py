@@ -2,26 +2,12 @@
 
 import pytest
 import torch
+from synthetic_episodes import episodes  # tests/ is on sys.path (pytest prepends it)
 from tensordict import TensorDict
 
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import ActorCriticNet, make_actor_critic
 from navrl.vracer.replay import ReFERReplayBuffer
-
-
-def _episodes(n_envs=6, steps=90, episode=30, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    t = torch.arange(steps).expand(n_envs, steps)
-    ids = torch.arange(n_envs).unsqueeze(-1) * 10 + t // episode
-    done = ((t + 1) % episode == 0).unsqueeze(-1)
-    odd = (ids % 2 == 1).unsqueeze(-1)
-    return TensorDict({
-        "observation": torch.randn(n_envs, steps, 3, generator=g), "action": torch.randn(n_envs, steps, 1, generator=g),
-        "loc": torch.zeros(n_envs, steps, 1), "scale": torch.ones(n_envs, steps, 1),
-        ("next", "reward"): torch.randn(n_envs, steps, 1, generator=g), ("next", "done"): done,
-        ("next", "terminated"): done & ~odd, ("next", "truncated"): done & odd,
-        ("next", "observation"): torch.randn(n_envs, steps, 3, generator=g),
-        ("collector", "traj_ids"): ids}, [n_envs, steps])
 
 
 @pytest.mark.numerics
@@ -33,7 +19,7 @@ def test_compiled_buffer_kernels_match_eager():
                                  full_recompute_interval=10) for c in (False, True)]
     for b in buffers:
         b.value_network = value
-        b.extend(_episodes())
+        b.extend(episodes())
     g = [torch.Generator().manual_seed(1) for _ in buffers]
     for _ in range(25):
         samples = [b.sample() for b in buffers]

@@ -9,6 +9,7 @@ and what rebuilds them, with the algorithm's name) and restores both with ``lear
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -20,9 +21,10 @@ from navrl.vracer.learner import NonFiniteError, VRACERTrainer, all_finite
 from navrl.vracer.networks import ActorCritic
 from navrl.vracer.replay import without_episodes_in_flight
 
+from .checkpoint import rng_state, set_rng_state
 from .export import policy_payload
 
-__all__ = ["Learner", "VRACERLearner", "finite_step", "learner_state"]
+__all__ = ["Learner", "LearnerGroup", "SingleLearner", "VRACERLearner", "finite_step", "learner_state"]
 
 
 @runtime_checkable
@@ -62,6 +64,89 @@ class Learner(Protocol):
 
     def load(self, checkpoint: dict) -> None:
         """Restore from a training checkpoint: ``checkpoint["policy"]`` (the payload) and its learner state."""
+
+
+class LearnerGroup(Protocol):
+    """The learners of the runs that one training loop (`navrl.experiment.training.train_runs`) trains together.
+
+    A single run's group is its one `Learner` (`SingleLearner`); a stack of V-RACER runs shares one gradient step
+    across its runs (`navrl.experiment.stacked_runs.StackedVRACERGroup`), each run seeing its own `Learner` view.
+
+    Attributes:
+        members: run ``i``'s learner: its policy, counters, diagnostics, state and payload (its ``update`` may
+            refuse to learn alone: the group learns).
+    """
+
+    members: list[Learner]
+
+    def update(self, batches: dict[int, TensorDictBase]) -> None:
+        """Learn from one collected batch of each live run ``i`` (``batches[i]``): store each, take the gradient
+        steps each run owes.  Raises `NonFiniteError` for a non-finite step it may not skip."""
+
+    def freeze(self, index: int) -> None:
+        """Run ``index`` reached its budget (or was finished before): it takes no more steps."""
+
+    def rng(self, index: int) -> AbstractContextManager:
+        """The context in which run ``index`` collects (its exploration noise's RNG stream)."""
+
+    def rng_state(self, index: int) -> dict:
+        """Run ``index``'s RNG state, for its checkpoint."""
+
+    def set_rng_state(self, index: int, state: dict) -> None:
+        """Restore run ``index``'s RNG state from its checkpoint."""
+
+    def checkpoint_extras(self) -> dict:
+        """Entries every checkpoint of the group's runs adds (e.g. ``stacked=True``)."""
+
+    def speed_scalars(self, elapsed: float) -> dict[str, float]:
+        """Group-wide throughput scalars logged with each run's diagnostics."""
+
+    def progress(self, elapsed: float) -> dict[str, str]:
+        """Values for the progress bar of a group of several runs."""
+
+    def summary_extras(self, phases: dict[str, float]) -> dict:
+        """Entries each run's summary adds (``phases``: the loop's wall seconds per phase so far)."""
+
+    def close(self) -> None:
+        """Give back what the group holds (e.g. the process's RNG state)."""
+
+
+class SingleLearner:
+    """One `Learner` as a `LearnerGroup`: the group of a single run, which draws from the global RNGs."""
+
+    def __init__(self, learner: Learner):
+        self.members = [learner]
+
+    def update(self, batches: dict[int, TensorDictBase]) -> None:
+        if 0 in batches:
+            self.members[0].update(batches[0])
+
+    def freeze(self, index: int) -> None:
+        pass
+
+    def rng(self, index: int) -> AbstractContextManager:
+        return nullcontext()
+
+    def rng_state(self, index: int) -> dict:
+        return rng_state()
+
+    def set_rng_state(self, index: int, state: dict) -> None:
+        set_rng_state(state)
+
+    def checkpoint_extras(self) -> dict:
+        return {}
+
+    def speed_scalars(self, elapsed: float) -> dict[str, float]:
+        return {}
+
+    def progress(self, elapsed: float) -> dict[str, str]:
+        return {}
+
+    def summary_extras(self, phases: dict[str, float]) -> dict:
+        return {}
+
+    def close(self) -> None:
+        pass
 
 
 def finite_step(total: torch.Tensor, params, on_nonfinite: str, step: int) -> bool:

@@ -1,17 +1,21 @@
-"""The one training loop: any `Learner` on the navigation env, with everything a run does around it.
+"""The one training loop: the runs of a `LearnerGroup` on the navigation env, with everything a run does around it.
 
-Read `train` top to bottom: the learner (built by the caller's factory), resume, the run's directory and logger,
-the collector, then the loop::
+A group is one `Learner` (`SingleLearner`: a V-RACER, SAC or PPO run) or the K runs of a stack that share one
+gradient step (`navrl.experiment.stacked_runs.StackedVRACERGroup`).  Read `train_runs` top to bottom: each run's
+`Run` (directory lock), the group (built by the caller's factory), each run's resume, directory, logger and
+collector, then the loop::
 
-    for data in collector:
-        run.record_batch(data)             # finished episodes: return, success, outcome
-        learner.update(data)               # store the batch, take the gradient steps it owes
-        collector.update_policy_weights_()
-        run.after_batch(...)               # periodic evaluation and checkpoint when due
+    while some run is short of its budget:
+        for each live run:  data = next(its collector);  run.record_batch(data)
+        group.update(batches)                  # store each batch, take the gradient steps each run owes
+        for each live run:
+            collector.update_policy_weights_()
+            run.after_batch(...)               # logs, periodic evaluation and checkpoint when due
+            if run.done: finish it             # last checkpoint, exported policy, final evaluation, summary
 
-and the end (last checkpoint, exported policy, final evaluation, summary).  V-RACER
-(`navrl.experiment.single_run`), SAC (``recipes/sac``) and PPO (``recipes/ppo``) all train through it; a stack
-of V-RACER runs shares one learner across runs instead (`navrl.experiment.stacked_runs`).
+`train(cfg, make_learner)` is that loop for one run: V-RACER (`navrl.experiment.single_run`), SAC (``recipes/sac``)
+and PPO (``recipes/ppo``) train through it, and `navrl.experiment.stacked_runs.train_many` is the same loop for a
+stack.
 """
 
 from __future__ import annotations
@@ -20,27 +24,30 @@ import math
 import multiprocessing as mp
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from functools import partial
 
 import torch
+from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from envs.navigation import NavigationConfig
 from navrl.backends.local_collectors import CollectorWorkerError
 from navrl.vracer.learner import NonFiniteError
 
-from .checkpoint import rng_state, set_rng_state
 from .config import RunConfig, parse_args, task_of
 from .factories import check_backend, make_collector
-from .learner import Learner
+from .learner import Learner, LearnerGroup, SingleLearner
 from .run import Run, RunStopped, summary_text
 
-__all__ = ["LOG_INTERVAL_S", "main", "train"]
+__all__ = ["LOG_INTERVAL_S", "main", "train", "train_runs"]
 
-#: seconds between two logged sets of the learner's diagnostics and speed scalars
+#: seconds between two logged sets of a run's learner diagnostics and speed scalars
 LOG_INTERVAL_S = 5.0
 
 LearnerFactory = Callable[[RunConfig, NavigationConfig], Learner]
+GroupFactory = Callable[[list[RunConfig], NavigationConfig], LearnerGroup]
 
 
 def train(cfg: RunConfig, make_learner: LearnerFactory) -> dict:
@@ -51,81 +58,173 @@ def train(cfg: RunConfig, make_learner: LearnerFactory) -> dict:
     directory in use) raise :class:`~navrl.experiment.run.RunStopped`, whose message names the last good
     checkpoint; `main` prints it as one line."""
     check_backend(cfg)
-    task = task_of(cfg)
-    run = Run(cfg, task)  # locks the directory; refuses one that holds another run
-    try:
-        return _train(cfg, task, run, make_learner)
-    finally:
-        run.close()
-
-
-def _train(cfg: RunConfig, task: NavigationConfig, run: Run, make_learner: LearnerFactory) -> dict:
     if cfg.workers > 0 and cfg.backend == "local":
         mp.set_start_method("fork", force=True)  # 0.1 s worker start instead of spawn's ~4 s
-    torch.set_num_threads(cfg.threads)
+    return train_runs([cfg], lambda configs, task: SingleLearner(make_learner(configs[0], task)))[0]
 
-    # 1. the learner: its networks, memory, losses and optimisers
-    learner = make_learner(cfg, task)
-    if learner.algorithm != cfg.algorithm:
-        raise ValueError(f"the learner is {learner.algorithm!r} but its config {type(cfg).__name__} names "
-                         f"{cfg.algorithm!r}: set the config's ALGORITHM to the learner's")
 
-    # 2. resume: everything but the envs' episodes in flight, which restart
+def train_runs(configs: list[RunConfig], make_group: GroupFactory, progress: bool | None = None,
+               position: int = 0) -> list[dict]:
+    """Train the runs of `configs` (one task) with the learners of ``make_group(configs, task)``, each to its own
+    budget; returns their summaries in order.  `progress`: one bar over all runs (default: any config's
+    ``progress``); `position`: its line, for processes training side by side (`navrl.experiment.schedule`)."""
+    task = task_of(configs[0])
+    runs: list[Run] = []
+    try:
+        for cfg in configs:  # each locks its directory and refuses one that holds another run
+            runs.append(Run(cfg, task))
+        show = any(c.progress for c in configs) if progress is None else progress
+        return _train(runs, task, make_group, show, position)
+    finally:
+        for run in runs:
+            run.close()
+
+
+@dataclass
+class _Member:
+    """One run of the loop: its `Run`, its learner (a stacked run's view of the shared one) and its collector."""
+
+    index: int
+    run: Run
+    learner: Learner
+    collector: object = None
+    batches: Iterator[TensorDictBase] | None = None
+    frames0: int = 0
+    steps0: int = 0
+    last_log: float = -math.inf  # the first batch after a gradient step logs at once, then every LOG_INTERVAL_S
+    summary: dict | None = None
+
+
+def _train(runs: list[Run], task: NavigationConfig, make_group: GroupFactory, show: bool, position: int
+           ) -> list[dict]:
+    torch.set_num_threads(runs[0].cfg.threads)
+
+    # 1. the learners: networks, memories, losses and optimisers
+    group = make_group([run.cfg for run in runs], task)
+    try:
+        members = [_Member(i, run, learner) for i, (run, learner) in enumerate(zip(runs, group.members, strict=True))]
+        for m in members:
+            if m.learner.algorithm != m.run.cfg.algorithm:
+                raise ValueError(f"the learner is {m.learner.algorithm!r} but its config {type(m.run.cfg).__name__} "
+                                 f"names {m.run.cfg.algorithm!r}: set the config's ALGORITHM to the learner's")
+        for m in members:
+            _start(m, group, show and len(members) == 1)
+        return _loop(members, group, show, position)
+    finally:
+        for m in members if "members" in locals() else []:
+            if m.collector is not None:
+                m.collector.shutdown()
+        group.close()
+
+
+def _start(m: _Member, group: LearnerGroup, say_finished: bool) -> None:
+    """2. resume (everything but the envs' episodes in flight, which restart); 3. directory, config file, logger,
+    evaluation schedule; 4. the collector, seeded anew on each resume."""
+    run = m.run
     state = run.resume_state()
     if state is not None:
-        finished = run.finished_summary()
-        if finished is not None:
-            if cfg.progress:
-                print(f"{run.dir} is finished ({run.record.count:,} of {cfg.episodes:,} episodes, summary.json): "
+        m.summary = run.finished_summary()
+        if m.summary is not None:  # finished before: nothing to train, its summary stands
+            if say_finished:
+                print(f"{run.dir} is finished ({run.record.count:,} of {run.cfg.episodes:,} episodes, summary.json): "
                       "nothing to resume; pass a larger --episodes to train it further")
-            return finished
-        learner.load(state)
-        set_rng_state(state["rng"])
-
-    # 3. directory, config file, logger, evaluation schedule; 4. collector (seeded anew on each resume)
+            group.freeze(m.index)
+            return
+        m.learner.load(state)
+        group.set_rng_state(m.index, state["rng"])
     run.open()
     try:
-        collector = make_collector(cfg, learner.policy, seed=run.collector_seed)
+        with group.rng(m.index):  # where a run's collector is built in its RNG stream
+            m.collector = make_collector(run.cfg, m.learner.policy, seed=run.collector_seed)
     except CollectorWorkerError as err:  # e.g. a Ray worker that did not join within --ray-connect-timeout
         raise run.stopped(err) from err
+    m.batches = iter(m.collector)
+    m.frames0, m.steps0 = m.learner.frames, m.learner.steps_done
 
-    def save() -> None:
-        run.save(learner.policy_payload(), learner.state_dict(), rng_state())
 
-    # 5. the loop
-    run.t0, frames0, steps0 = time.perf_counter(), learner.frames, learner.steps_done
-    last_log = -math.inf  # the first batch after a gradient step logs at once, then every LOG_INTERVAL_S
-    bar = tqdm(total=cfg.episodes, initial=run.record.count, unit="ep", disable=not cfg.progress, desc=cfg.run_name)
+def _save(m: _Member, group: LearnerGroup) -> None:
+    m.run.save(m.learner.policy_payload(), m.learner.state_dict(), group.rng_state(m.index),
+               **group.checkpoint_extras())
+
+
+def _finish(m: _Member, group: LearnerGroup, phases: dict[str, float]) -> None:
+    """6. last checkpoint, exported policy, final deterministic evaluation, figures and summary; the run freezes."""
+    collector, m.collector = m.collector, None
+    extras = {"collector_restarts": getattr(collector, "restarts", 0),
+              "collector_failures": list(getattr(collector, "failures", [])),
+              "skipped_steps": m.learner.skipped_steps}
+    collector.shutdown()
+    group.freeze(m.index)
+    learner = m.learner
+    m.summary = m.run.finish(partial(_save, m, group), learner.policy_payload(), learner.policy, learner.frames,
+                             learner.steps_done, m.frames0, m.steps0, **extras, **group.summary_extras(phases))
+
+
+def _stopped(live: list[_Member], err: BaseException) -> RunStopped:
+    if len(live) == 1:
+        return live[0].run.stopped(err)
+    return RunStopped(f"stacked runs {', '.join(m.run.cfg.run_name for m in live)} stopped: {err}; their last "
+                      "checkpoints are intact: rerun the same command with --resume")
+
+
+def _loop(members: list[_Member], group: LearnerGroup, show: bool, position: int) -> list[dict]:
+    """5. the loop, until every run reached its budget."""
+    t0 = time.perf_counter()
+    for m in members:
+        m.run.t0 = t0
+    phases = {"collect": 0.0, "learn": 0.0, "after_batch": 0.0}  # wall seconds per phase, for the record
+    cfgs = [m.run.cfg for m in members]
+    bar = tqdm(total=sum(c.episodes for c in cfgs), initial=sum(min(m.run.record.count, m.run.cfg.episodes)
+                                                                 for m in members),
+               unit="ep", disable=not show, position=position, dynamic_ncols=True,
+               desc=cfgs[0].run_name if len(cfgs) == 1 else
+               "+".join(dict.fromkeys(c.sensors for c in cfgs)) + f" x{len(cfgs)}")
+    live = [m for m in members if m.summary is None]
+    trained = bool(live)
     try:
-        for data in collector:
-            bar.update(run.record_batch(data))
-            learner.update(data)
-            collector.update_policy_weights_()
-            now = time.perf_counter()
-            if now - last_log > LOG_INTERVAL_S and learner.steps_done > steps0:
-                elapsed = now - run.t0
-                run.log_diagnostics(learner.diagnostics() | {
-                    "train/frames": learner.frames, "speed/env_frames_per_s": (learner.frames - frames0) / elapsed,
-                    "speed/gradient_steps_per_s": (learner.steps_done - steps0) / elapsed})
-                bar.set_postfix(success=f"{run.record.recent_success_rate():.1%}", **learner.progress())
-                last_log = now
-            run.after_batch(learner.policy, save)
-            if run.done:
-                break
+        for m in live:
+            if m.run.done:  # resumed at its budget: only the outputs are missing
+                _finish(m, group, phases)
+        live = [m for m in live if m.summary is None]
+        while live:
+            t = time.perf_counter()
+            batches = {}
+            for m in live:
+                with group.rng(m.index):
+                    data = next(m.batches)
+                bar.update(m.run.record_batch(data))
+                batches[m.index] = data
+            t1 = time.perf_counter()
+            group.update(batches)
+            t2 = time.perf_counter()
+            for m in live:
+                m.collector.update_policy_weights_()
+                learner = m.learner
+                if t2 - m.last_log > LOG_INTERVAL_S and learner.steps_done > m.steps0:
+                    elapsed = t2 - m.run.t0
+                    m.run.log_diagnostics(learner.diagnostics() | group.speed_scalars(elapsed) | {
+                        "train/frames": learner.frames,
+                        "speed/env_frames_per_s": (learner.frames - m.frames0) / elapsed,
+                        "speed/gradient_steps_per_s": (learner.steps_done - m.steps0) / elapsed})
+                    m.last_log = t2
+                    if len(members) == 1:
+                        bar.set_postfix(success=f"{m.run.record.recent_success_rate():.1%}", **learner.progress())
+                    else:
+                        bar.set_postfix(live=len(live), **group.progress(elapsed))
+                m.run.after_batch(learner.policy, partial(_save, m, group))
+                if m.run.done:
+                    _finish(m, group, phases)
+            phases["collect"] += t1 - t
+            phases["learn"] += t2 - t1
+            phases["after_batch"] += time.perf_counter() - t2
+            live = [m for m in live if m.summary is None]
     except (CollectorWorkerError, NonFiniteError) as err:
-        raise run.stopped(err) from err
+        raise _stopped(live, err) from err
     finally:
         bar.close()
-        collector.shutdown()
-
-    # 6. last checkpoint, exported policy, final deterministic evaluation, figures and summary
-    summary = run.finish(save, learner.policy_payload(), learner.policy, learner.frames, learner.steps_done,
-                         frames0, steps0, collector_restarts=getattr(collector, "restarts", 0),
-                         collector_failures=list(getattr(collector, "failures", [])),
-                         skipped_steps=learner.skipped_steps)
-    if cfg.progress:
-        print(summary_text(summary, run.dir))
-    return summary
+    if show and len(members) == 1 and trained:
+        print(summary_text(members[0].summary, members[0].run.dir))
+    return [m.summary for m in members]
 
 
 def main(defaults: RunConfig, make_learner: LearnerFactory, description: str | None = None,

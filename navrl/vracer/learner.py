@@ -28,7 +28,7 @@ from navrl.vracer.refer import annealed
 from navrl.vracer.replay import ReFERReplayBuffer
 
 __all__ = ["NON_FINITE_ACTIONS", "NonFiniteError", "VRACERTrainer", "all_finite", "evaluate_policy",
-           "gradient_steps_owed", "observe_batch", "step_diagnostics"]
+           "gradient_steps_owed", "learner_state_dict", "observe_batch", "step_diagnostics"]
 
 #: what a step does with a non-finite loss or gradient: raise `NonFiniteError`, or skip the step and count it
 NON_FINITE_ACTIONS = ("stop", "skip")
@@ -88,6 +88,16 @@ def step_diagnostics(out: Mapping, buffer: ReFERReplayBuffer, lr: float, run: in
                     "refer/far_fraction_memory": buffer.far_fraction, "train/lr": float(lr),
                     "train/gradient_steps": buffer.gradient_steps})
     return scalars
+
+
+def learner_state_dict(buffer: ReFERReplayBuffer, optimizer_state: dict, frames: int, steps_done: int,
+                       base_lr: Iterable[float], skipped_steps: int = 0) -> dict:
+    """A V-RACER learner's checkpoint entry (`VRACERTrainer.state_dict` without the network): one format for single
+    and stacked runs (``optimizer_state``: a ``torch.optim.Adam`` state dict; a stacked run's slice of its
+    `StackedAdam` in that format), so that either resumes the other's checkpoint."""
+    return {"buffer": buffer.state_dict(), "optimizer": optimizer_state, "frames": int(frames),
+            "steps_done": int(steps_done), "base_lr": [float(lr) for lr in base_lr],
+            "skipped_steps": int(skipped_steps)}
 
 
 class VRACERTrainer:
@@ -239,8 +249,8 @@ class VRACERTrainer:
         """Buffer (contents, counters, beta, RNG), network (the loss's weights; ``network=False``: left out, for a
         caller that saves them itself, as a run does with its policy), optimiser and frame accounting; tensors and
         scalars only."""
-        state = {"buffer": self.buffer.state_dict(), "optimizer": self.optimizer.state_dict(), "frames": self.frames,
-                 "steps_done": self.steps_done, "base_lr": list(self.base_lr), "skipped_steps": self.skipped_steps}
+        state = learner_state_dict(self.buffer, self.optimizer.state_dict(), self.frames, self.steps_done,
+                                   self.base_lr, self.skipped_steps)
         if network:
             state["loss"] = self.loss.state_dict()
         return state
