@@ -4,7 +4,8 @@ The full step is: sample B distinct steps from a full 2^18-step memory, gather t
 targets, forward, surrogate loss, backward, Adam, then the in-place buffer update (rho, V, far-policy count,
 beta, c_max, Retrace coefficients and block summaries of the sampled episodes), i.e. ``VRACERTrainer.step``.
 Variants (eager / fused Adam / compiled loss / compiled buffer kernels / compiled Adam / the fused step of
-`navrl.vracer.fused_step`, what a run with ``compile=True`` takes) are timed interleaved,
+`navrl.vracer.fused_step`, one step per graph and a run's batch of 128 steps, 4 per graph, which is what a run
+with ``compile=True`` takes) are timed interleaved,
 best of several rounds, so that a loaded machine biases them alike.  Also timed: the per-step Retrace
 recompute of the sampled episodes done literally (padded backward scan over their prefixes), for comparison
 with the blocked solver the memory uses.
@@ -54,7 +55,8 @@ def synthetic_batch(n_envs: int, steps: int, episode_steps: int, obs_dim: int, a
     )
 
 
-def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fused: bool = False):
+def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fused: bool = False,
+                   steps_per_call: int = 1):
     ac = make_actor_critic(args.obs_dim, args.action_dim, activation=args.activation)
     buffer = ReFERReplayBuffer(args.memory, batch_size=args.batch, max_episode_steps=args.episode_steps,
                                value_network=ac.value, obs_normalizer=ac.net.normalizer, compile=compile_buffer)
@@ -66,7 +68,11 @@ def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fu
     if adam == "compiled":
         optimizer.step = torch.compile(optimizer.step)
     trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0, fused=fused)
-    return trainer.step
+    if steps_per_call == 1:
+        return trainer.step
+    step = lambda: trainer.take_steps(steps_per_call)  # noqa: E731
+    step.steps = steps_per_call  # timed per step
+    return step
 
 
 def make_bare_step(args, fused: bool):
@@ -123,9 +129,9 @@ def timed(fns: dict, rounds: int, iters: int, warmup: int) -> dict:
     for _ in range(rounds):
         for name, fn in fns.items():
             t0 = time.perf_counter()
-            for _ in range(iters):
+            for _ in range(calls := max(1, iters // getattr(fn, "steps", 1))):
                 fn()
-            best[name] = min(best[name], (time.perf_counter() - t0) / iters)
+            best[name] = min(best[name], (time.perf_counter() - t0) / (calls * getattr(fn, "steps", 1)))
     return best
 
 
@@ -162,7 +168,9 @@ def main(argv=None):
             "V-RACER compiled loss, fused Adam": make_full_step(args, True, False, "fused"),
             "V-RACER compiled loss+buffer, fused Adam": make_full_step(args, True, True, "fused"),
             "V-RACER compiled loss+buffer+Adam": make_full_step(args, True, True, "compiled"),
-            "V-RACER fused: gather..Adam one graph (runs' default)": make_full_step(args, True, True, "fused", True),
+            "V-RACER fused: gather..Adam one graph, 1 step": make_full_step(args, True, True, "fused", True),
+            "V-RACER fused, a run's batch (128 steps, 4 per graph)": make_full_step(args, True, True, "fused", True,
+                                                                                    128),
         }
         for fn in variants.values():
             for _ in range(3):
@@ -180,7 +188,7 @@ def main(argv=None):
         from torch.profiler import ProfilerActivity, profile
 
         for name in ("V-RACER compiled loss+buffer, fused Adam",
-                     "V-RACER fused: gather..Adam one graph (runs' default)"):
+                     "V-RACER fused, a run's batch (128 steps, 4 per graph)"):
             with profile(activities=[ProfilerActivity.CPU]) as prof:
                 for _ in range(args.profile):
                     fns[name]()

@@ -22,7 +22,8 @@ RTOL, ATOL = 1e-3, 1e-5
 LOSS_ATOL = 1e-4
 
 
-def _trainer(fused: bool, compile_graph: bool = True, on_nonfinite: str = "stop") -> VRACERTrainer:
+def _trainer(fused: bool, compile_graph: bool = True, on_nonfinite: str = "stop", lr: float = 1e-3,
+             steps_per_graph: int = 4) -> VRACERTrainer:
     torch.manual_seed(3)
     ac = make_actor_critic(4, 1, output_init_scale=1.0)
     buffer = ReFERReplayBuffer(800, batch_size=32, max_episode_steps=40, block_size=8, seed=5, compile=False,
@@ -30,13 +31,14 @@ def _trainer(fused: bool, compile_graph: bool = True, on_nonfinite: str = "stop"
                                obs_normalizer=ac.net.normalizer, eta=1e-2)
     buffer.extend(episodes(n_envs=8, steps=120, episode=40, obs_dim=4, behaviour=True))
     loss = VRACERLoss(ac.module)
-    optimizer = torch.optim.Adam(ac.net.parameters(), lr=1e-3, fused=True)
+    optimizer = torch.optim.Adam(ac.net.parameters(), lr=lr, fused=True)
     trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0, lr_anneal=1e-2, on_nonfinite=on_nonfinite,
                             fused=False)
     if fused:
         from navrl.vracer.fused_step import FusedVRACERStep
 
-        trainer._fused = FusedVRACERStep(loss, buffer, optimizer, compile=compile_graph)
+        trainer._fused = FusedVRACERStep(loss, buffer, optimizer, compile=compile_graph,
+                                         steps_per_graph=steps_per_graph)
     return trainer
 
 
@@ -77,6 +79,39 @@ def _through_a_file(state: dict) -> dict:
     torch.save(state, f)
     f.seek(0)
     return torch.load(f, weights_only=False)
+
+
+@pytest.mark.parametrize("compile_graph", [False, pytest.param(True, marks=[pytest.mark.slow, pytest.mark.inductor])])
+@pytest.mark.numerics
+def test_several_steps_per_graph_are_the_eager_steps(one_thread, compile_graph):
+    """Batches of owed steps taken 4 to a graph (V(s_T) of sampled truncated ends, beta, c_max and the far count
+    updated inside it), single steps where a periodic pass of the memory (every 7 and 15 steps here) would fall
+    inside a graph: the same steps as the eager ones."""
+    eager, fused = _trainer(False), _trainer(True, compile_graph)
+    calls = []
+    graph = fused._fused._graph
+    fused._fused._graph = lambda *a: calls.append(len(a[6])) or graph(*a)
+    for n in (13, 9, 18):  # 40 steps, as a run's batches owe them
+        e, f = eager.take_steps(n), fused.take_steps(n)
+    assert sum(calls) == 40 and calls.count(4) >= 5  # blocks of 4 did happen, around the periodic passes
+    for key in ("loss_policy", "loss_value", "loss_kl", "beta", "c_max"):
+        torch.testing.assert_close(f[key], e[key].reshape(f[key].shape), rtol=RTOL, atol=LOSS_ATOL)
+    _assert_same(eager, fused)
+    sa, sb = eager.buffer.storage, fused.buffer.storage
+    torch.testing.assert_close(sa._ep_final_value, sb._ep_final_value, rtol=RTOL, atol=ATOL)  # V(s_T) refreshed
+    assert not torch.equal(sa._ep_final_value, _trainer(False).buffer.storage._ep_final_value)
+
+
+def test_a_graph_of_steps_stops_where_the_eager_steps_stop(one_thread):
+    """A learning rate that blows the weights up after the first step: the eager steps raise at step 1, and so
+    does a graph of 4, having applied exactly the first step (nothing of the second, the memory included)."""
+    eager = _trainer(False, lr=1e30)
+    fused = _trainer(True, compile_graph=False, lr=1e30)
+    for trainer in (eager, fused):
+        with pytest.raises(NonFiniteError, match="at gradient step 1"):
+            trainer.take_steps(4)
+    assert eager.steps_done == fused.steps_done == 1 and eager.buffer.gradient_steps == fused.buffer.gradient_steps
+    _assert_same(eager, fused)
 
 
 @pytest.mark.numerics

@@ -189,8 +189,8 @@ class VRACERLearner:
 
     def update(self, data: TensorDictBase) -> int:
         owed = self.trainer.observe(data)
-        for _ in range(owed):
-            self._out = self.trainer.step()
+        if owed:
+            self._out = self.trainer.take_steps(owed)
         return owed
 
     def diagnostics(self) -> dict[str, float]:

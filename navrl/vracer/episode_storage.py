@@ -27,7 +27,7 @@ from torchrl.data.replay_buffers.storages import Storage
 
 from navrl.vracer.retrace import BlockedLinearRecurrence, query_blocked, refresh_blocks_
 
-__all__ = ["Episode", "EpisodeStorage", "gather_minibatch", "update_replayed_slots"]
+__all__ = ["Episode", "EpisodeStorage", "gather_minibatch", "leaf_coefficients", "update_replayed_slots"]
 
 _FIRST, _LAST, _TRUNCATED = 1, 2, 4
 _RHO, _VALUE, _TARGET = 0, 1, 2
@@ -108,6 +108,25 @@ def update_replayed_slots(
     refresh_blocks_(table, torch.div(slots, offsets.shape[0], rounding_mode="floor"), offsets, layout, table_base)
     truncated = (flags & _TRUNCATED) != 0
     return far_delta, truncated if apply is None else truncated & apply
+
+
+def leaf_coefficients(slots: Tensor, rows: Tensor, replay: Tensor, row_flags: Tensor, row_episode: Tensor,
+                      final_value: Tensor, reward_col: int, reward_scale: float | Tensor, gamma: float, size: int
+                      ) -> tuple[Tensor, Tensor]:
+    """The Retrace coefficients ``(a, b)`` of ``Q_t = a_t + b_t Q_{t+1}`` at ring ``slots`` from the stored fields:
+    ``a = r + gamma (1 - rho_bar') V'``, ``b = gamma rho_bar'`` from the next step's ``rho``/``V``, and at an
+    episode's last step ``a = r + gamma V(s_T)`` (0 on termination), ``b = 0``."""
+    flags = row_flags[slots]
+    last = (flags & _LAST) != 0
+    truncated = (flags & _TRUNCATED) != 0
+    reward = rows[slots, reward_col] * reward_scale
+    nxt = torch.remainder(slots + 1, size)
+    rho_bar = replay[nxt, _RHO].clamp(max=1.0)
+    value = replay[nxt, _VALUE]
+    final = torch.where(truncated, final_value[row_episode[slots]], torch.zeros_like(reward))
+    a = torch.where(last, reward + gamma * final, reward + gamma * (1.0 - rho_bar) * value)
+    b = torch.where(last, torch.zeros_like(rho_bar), gamma * rho_bar)
+    return a, b
 
 
 def _gather_one(rows: Tensor, table: Tensor, index: Tensor, offsets: Tensor, follow: Tensor, identity: int
@@ -387,17 +406,17 @@ class EpisodeStorage(Storage):
     # -- Retrace coefficients --------------------------------------------------------------------------------
     def _leaves(self, slots: Tensor) -> tuple[Tensor, Tensor]:
         """Coefficients ``(a, b)`` of ``Q_t = a_t + b_t Q_{t+1}`` at ``slots`` from the stored fields."""
-        flags = self._row_flags[slots]
-        last = (flags & _LAST) != 0
-        truncated = (flags & _TRUNCATED) != 0
-        reward = self._rows[slots, self._reward_col] * self.reward_scale
-        nxt = torch.remainder(slots + 1, self.size)
-        rho_bar = self._replay[nxt, _RHO].clamp(max=1.0)
-        value = self._replay[nxt, _VALUE]
-        final = torch.where(truncated, self._ep_final_value[self._row_episode[slots]], torch.zeros_like(reward))
-        a = torch.where(last, reward + self.gamma * final, reward + self.gamma * (1.0 - rho_bar) * value)
-        b = torch.where(last, torch.zeros_like(rho_bar), self.gamma * rho_bar)
-        return a, b
+        return leaf_coefficients(slots, self._rows, self._replay, self._row_flags, self._row_episode,
+                                 self._ep_final_value, self._reward_col, self.reward_scale, self.gamma, self.size)
+
+    def final_value_inputs(self) -> tuple[Tensor, Tensor, Tensor]:
+        """What refreshing ``V(s_T)`` of sampled truncated ends reads and writes: ``(row_episode, final_obs,
+        final_value)`` (for a caller that does it inside its own graph, `navrl.vracer.fused_step`)."""
+        return self._row_episode, self._ep_final_obs, self._ep_final_value
+
+    def set_far_count(self, count: int) -> None:
+        """The far-policy count as a caller that updated it inside its own graph computed it."""
+        self._far_count = int(count)
 
     def _refresh_leaves(self, slots: Tensor) -> None:
         a, b = self._leaves(slots)

@@ -33,11 +33,13 @@ import torch
 from torch import Tensor
 from torch.func import functional_call, grad_and_value
 
-from navrl.vracer.episode_storage import gather_minibatch, update_replayed_slots
-from navrl.vracer.loss import CORE_KEYS, VRACERLoss, vracer_core
+from navrl.vracer.episode_storage import gather_minibatch, leaf_coefficients, update_replayed_slots
+from navrl.vracer.loss import VRACERLoss, vracer_core
+from navrl.vracer.refer import annealed, update_beta
 from navrl.vracer.replay import ReFERReplayBuffer
+from navrl.vracer.retrace import refresh_blocks_
 
-__all__ = ["FusedVRACERStep", "adam_update_", "fused_step_graph"]
+__all__ = ["FusedVRACERStep", "adam_update_", "fused_steps_graph"]
 
 
 def adam_update_(params: dict[str, Tensor], grads: dict[str, Tensor], exp_avg: dict[str, Tensor],
@@ -64,45 +66,86 @@ def adam_update_(params: dict[str, Tensor], grads: dict[str, Tensor], exp_avg: d
         t.copy_(torch.where(apply, t_new, t))
 
 
-def fused_step_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: dict[str, Tensor],
-                     exp_avg: dict[str, Tensor], exp_avg_sq: dict[str, Tensor], step: dict[str, Tensor], lr: Tensor,
-                     slots: Tensor, beta: Tensor, c_max: Tensor, memory: tuple[Tensor, ...], follow: Tensor,
-                     identity: int, settings: tuple, columns: tuple[tuple[int, int], ...], obs_shape: tuple[int, ...],
-                     kl_direction: str, betas: tuple[float, float], eps: float
-                     ) -> tuple[Tensor, tuple[Tensor, ...], Tensor, Tensor]:
-    """Gather, V-RACER loss, gradient, finite check, masked Adam and masked memory update: the body
-    :class:`FusedVRACERStep` compiles.
+def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: dict[str, Tensor],
+                      exp_avg: dict[str, Tensor], exp_avg_sq: dict[str, Tensor], step: dict[str, Tensor],
+                      slots: Tensor, schedule: Tensor, hyper: Tensor, memory: tuple[Tensor, ...],
+                      final: tuple[Tensor, ...] | None, follow: Tensor, identity: int, settings: tuple,
+                      columns: tuple[tuple[int, int], ...], obs_shape: tuple[int, ...], kl_direction: str,
+                      betas: tuple[float, float], eps: float) -> tuple[Tensor, Tensor, Tensor]:
+    """``k = len(slots)`` V-RACER + ReF-ER gradient steps, each the eager step's sequence: the body
+    :class:`FusedVRACERStep` compiles (one graph for ``k`` steps).
 
-    ``memory`` and ``settings``: `EpisodeStorage.replay_update_inputs` (``memory`` = rows, replay fields, flags and
-    the Retrace table, written in place); ``follow``/``identity``: the Retrace query's; ``columns``: the row's
-    (start, end) of observation, action, loc and scale; ``obs_shape`` the observation's shape (rows hold it flat).
-    Returns the finite flag, :func:`~navrl.vracer.loss.vracer_core`'s outputs (losses, per-sample ``rho`` and ``V``,
-    diagnostics), and :func:`~navrl.vracer.episode_storage.update_replayed_slots`' far-count change and truncated
-    ends (0 and none when the step was not finite)."""
+    Per step ``i`` (minibatch ``slots[i]``, drawn by the memory's sampler beforehand: its draws do not depend on the
+    memory's contents), with ``k_i`` the gradient-step count before it:
+
+    1. ``lr = lr_0 / (1 + A k_i)``, ``c_max = 1 + C / (1 + A k_i)``, the current ``beta`` (float64, as the host's);
+    2. gather the rows and Retrace targets; the V-RACER surrogate and its gradient; the finite check;
+    3. Adam, then the memory's replay update (``rho``, ``V``, targets, Retrace coefficients, far count);
+    4. ``V(s_T)`` of the sampled truncated episode ends with the updated network, and their coefficients
+       (``final`` given: the memory's `EpisodeStorage.final_value_inputs`);
+    5. ReF-ER's schedule: ``beta`` from the memory's far fraction (rule 2), ``k += 1``, the memory's ``c_max``.
+
+    A step that is not finite, and every later step of the graph, applies nothing (masks, no branches).
+    ``schedule`` is ``[k_0, beta, far_count, stored steps]`` (float64), ``hyper`` ``[lr_0, A_lr, C, A, D, eta]``
+    (float64); ``memory``, ``settings`` are `EpisodeStorage.replay_update_inputs`; ``columns`` the row's (start,
+    end) of observation, action, loc and scale; ``obs_shape`` the observation's shape.  Returns the steps applied,
+    the schedule after them ``[k, beta, far_count]`` and each step's scalars ``[k, 10]``
+    (`FusedVRACERStep.OUT_KEYS`)."""
     replay, rows, row_flags, table = memory
-    offsets = settings[3]
-    batch, targets = gather_minibatch(rows, table, slots, offsets, follow, identity)
-    observation, action, loc, scale = (batch[:, lo:hi] for lo, hi in columns)
-    observation = observation.reshape(observation.shape[0], *obs_shape)
+    c_max_t, reward_scale, gamma, offsets, reward_col, sink, layout, size = settings
+    lr0, lr_anneal, clip, anneal, tolerance, eta = hyper.unbind()
+    k, beta, far_count, stored = schedule.unbind()
+    apply = torch.ones((), dtype=torch.bool)
+    applied = torch.zeros((), dtype=torch.int64)
+    scalars = []
 
     def forward(p: dict[str, Tensor], b: dict[str, Tensor], obs: Tensor):
         return functional_call(net, {**p, **b}, (obs,))
 
-    def total(p: dict[str, Tensor]) -> tuple[Tensor, tuple[Tensor, ...]]:
-        values = vracer_core(forward, p, buffers, observation, action, loc, scale, targets, beta, c_max,
-                             kl_direction)
-        return values[0] + values[1] + values[2], values
+    for index in slots.unbind():
+        lr = (lr0 / (1.0 + lr_anneal * k)).to(torch.float32)
+        c_max64 = 1.0 + clip / (1.0 + anneal * k)
+        beta_f, c_max_f = beta.to(torch.float32).reshape(1), c_max64.to(torch.float32).reshape(1)
+        batch, targets = gather_minibatch(rows, table, index, offsets, follow, identity)
+        observation, action, loc, scale = (batch[:, lo:hi] for lo, hi in columns)
+        observation = observation.reshape(observation.shape[0], *obs_shape)
 
-    grads, (loss, values) = grad_and_value(total, has_aux=True)(params)
-    finite = torch.isfinite(torch.stack([loss, *(g.sum() for g in grads.values())]).sum())
-    adam_update_(params, grads, exp_avg, exp_avg_sq, step, lr, betas[0], betas[1], eps, finite)
-    far_delta, truncated = update_replayed_slots(replay, rows, row_flags, table, slots, values[3], values[4],
-                                                 targets, *settings, apply=finite)
-    return finite, values, far_delta, truncated
+        def total(p: dict[str, Tensor], observation=observation, action=action, loc=loc, scale=scale,
+                  targets=targets, beta_f=beta_f, c_max_f=c_max_f) -> tuple[Tensor, tuple[Tensor, ...]]:
+            values = vracer_core(forward, p, buffers, observation, action, loc, scale, targets, beta_f, c_max_f,
+                                 kl_direction)
+            return values[0] + values[1] + values[2], values
+
+        grads, (loss, values) = grad_and_value(total, has_aux=True)(params)
+        finite = torch.isfinite(torch.stack([loss, *(g.sum() for g in grads.values())]).sum())
+        apply = apply & finite
+        adam_update_(params, grads, exp_avg, exp_avg_sq, step, lr, betas[0], betas[1], eps, apply)
+        far_delta, truncated = update_replayed_slots(replay, rows, row_flags, table, index, values[3], values[4],
+                                                     targets, *settings, apply=apply)
+        far_count = far_count + far_delta.to(torch.float64).sum()
+        if final is not None:  # V(s_T) of the sampled truncated ends (each episode's last step: distinct)
+            row_episode, final_obs, final_value = final
+            episodes = row_episode[index]
+            v_final = forward(params, buffers, final_obs[episodes].reshape(-1, *obs_shape))[2].reshape(-1)
+            # old + (-old) = 0 and 0 + V = V exactly; other slots of the same episodes add exact zeros
+            final_value.index_put_((episodes,), torch.where(truncated, -final_value[episodes], 0.0), accumulate=True)
+            final_value.index_put_((episodes,), torch.where(truncated, v_final.to(final_value.dtype), 0.0),
+                                   accumulate=True)
+            a, b = leaf_coefficients(index, rows, replay, row_flags, row_episode, final_value, reward_col,
+                                     reward_scale, gamma, size)
+            table.index_put_((index,), torch.where(truncated.unsqueeze(-1), torch.stack([a, b], -1), table[index]))
+            refresh_blocks_(table, torch.div(index, offsets.shape[0], rounding_mode="floor"), offsets, layout)
+        beta = torch.where(apply, update_beta(beta, far_count / stored, tolerance, eta), beta)
+        k = torch.where(apply, k + 1.0, k)
+        c_next = 1.0 + clip / (1.0 + anneal * k)
+        c_max_t.copy_(torch.stack([c_next, 1.0 / c_next]).to(c_max_t.dtype))
+        applied = applied + apply.to(torch.int64)
+        scalars.append(torch.stack([values[0], values[1], values[2], *values[5:], beta_f[0], c_max_f[0]]))
+    return applied, torch.stack([k, beta, far_count]), torch.stack(scalars)
 
 
 class FusedVRACERStep:
-    """One V-RACER + ReF-ER gradient step of a single run with everything from the gather to Adam in one graph.
+    """V-RACER + ReF-ER gradient steps of a single run, ``k`` at a time in one compiled graph.
 
     Args:
         loss: the run's :class:`~navrl.vracer.loss.VRACERLoss` (one network, on the memory's device).
@@ -110,13 +153,21 @@ class FusedVRACERStep:
         optimizer: its ``torch.optim.Adam`` over exactly the network's parameters (one group; no weight decay,
             amsgrad, maximize); its state tensors are updated in place, so its ``state_dict`` stays the checkpoint.
         compile: ``torch.compile`` the graph (False: the same function run eagerly, for tests).
+        steps_per_graph: ``k`` of the graph that takes several steps (a second graph takes one: for the steps
+            before a periodic pass of the memory, which runs on the host between graphs, and for the rest of a
+            batch's steps).
 
-    ``step(lr)`` returns ``(finite, out)``: whether the loss and gradients were finite (if not, nothing was
-    applied and the memory is untouched) and the step's losses and diagnostics (``VRACERLoss``'s output keys).
+    `steps` returns ``(applied, out)``: how many of the asked steps were applied (fewer: the next one was not
+    finite, and nothing of it or after it was applied, memory included) and the scalars of the last applied step
+    (of the failed one, if any) under ``VRACERLoss``'s output keys.
     """
 
+    #: the scalars each step returns, in the graph's order
+    OUT_KEYS = ("loss_policy", "loss_value", "loss_kl", "importance_weight", "far_fraction", "kl", "value_error",
+                "policy_scale", "beta", "c_max")
+
     def __init__(self, loss: VRACERLoss, buffer: ReFERReplayBuffer, optimizer: torch.optim.Optimizer,
-                 compile: bool = True):
+                 compile: bool = True, steps_per_graph: int = 4):
         if loss.stack is not None:
             raise ValueError("FusedVRACERStep is a single run's step; stacked runs step with StackedVRACER")
         if not isinstance(optimizer, torch.optim.Adam) or len(optimizer.param_groups) != 1:
@@ -128,14 +179,16 @@ class FusedVRACERStep:
         if unsupported:
             raise ValueError(f"FusedVRACERStep runs plain Adam; this one sets {', '.join(unsupported)}: use the "
                              "eager step")
+        if steps_per_graph < 1:
+            raise ValueError(f"steps_per_graph must be at least 1, got {steps_per_graph}")
         self.net = loss.actor_critic
         names = {id(p): n for n, p in self.net.named_parameters()}
         if {id(p) for p in group["params"]} != set(names) or len(group["params"]) != len(names):
             raise ValueError("the optimizer must hold exactly the loss network's parameters")
         self.loss, self.buffer, self.optimizer = loss, buffer, optimizer
+        self.steps_per_graph = int(steps_per_graph)
         self._named = [(names[id(p)], p) for p in group["params"]]
-        self._lr = torch.tensor(float(group["lr"]) if not isinstance(group["lr"], Tensor) else group["lr"].item())
-        self._graph = _own_compiled_graph() if compile else fused_step_graph
+        self._graph = _own_compiled_graph() if compile else fused_steps_graph
         self._constants: tuple | None = None
 
     def _state(self) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
@@ -152,12 +205,12 @@ class FusedVRACERStep:
 
     def _fixed(self, storage, group: dict) -> tuple:
         """What the graph was compiled for besides tensors; its guards do not check it (see `_own_compiled_graph`),
-        so this does, on every step."""
+        so this does, on every call."""
         c = storage.columns
         settings = storage.replay_update_inputs()[1]
         constants = (storage.recurrence.identity, tuple(c[k] for k in ("observation", "action", "loc", "scale")),
                      storage.obs_shape, self.loss.kl_direction, tuple(group["betas"]), float(group["eps"]),
-                     tuple(x for x in settings if not isinstance(x, Tensor)))
+                     storage.value_fn is not None, tuple(x for x in settings if not isinstance(x, Tensor)))
         if self._constants is None:
             self._constants = constants
         elif constants != self._constants:
@@ -165,38 +218,61 @@ class FusedVRACERStep:
                                f"compiled ({self._constants} -> {constants}): build a new trainer")
         return constants
 
-    def step(self, lr: float) -> tuple[bool, dict[str, Tensor]]:
+    def block(self, remaining: int) -> int:
+        """How many of ``remaining`` owed steps the next graph takes: ``steps_per_graph`` unless fewer remain or a
+        periodic pass of the memory (every ``far_recount_interval`` / ``full_recompute_interval`` steps) falls
+        before the last of them; else 1."""
+        k, done = self.steps_per_graph, self.buffer.gradient_steps
+        if k == 1 or remaining < k:
+            return 1
+        for interval in (self.buffer.far_recount_interval, self.buffer.full_recompute_interval):
+            if (done // interval + 1) * interval < done + k:
+                return 1
+        return k
+
+    def steps(self, k: int, base_lr: float, lr_anneal: float) -> tuple[int, dict[str, Tensor]]:
+        """Take ``k`` gradient steps (`block` says how many may go together) with the learning rate
+        ``base_lr / (1 + lr_anneal * step)``."""
         buffer = self.buffer
         buffer.start_training()
         storage = buffer.storage
-        slots, _ = buffer.sampler.sample(storage, buffer.batch_size)  # the eager step's draw
+        slots = torch.stack([buffer.sampler.sample(storage, buffer.batch_size)[0] for _ in range(k)])  # the draws
         group = self.optimizer.param_groups[0]
-        identity, columns, obs_shape, kl_direction, betas, eps = self._fixed(storage, group)[:6]
+        identity, columns, obs_shape, kl_direction, betas, eps, refresh = self._fixed(storage, group)[:7]
+        schedule = buffer.schedule
+        state = torch.tensor([schedule.step, schedule.beta, storage.far_count, len(storage)], dtype=torch.float64)
+        hyper = torch.tensor([base_lr, lr_anneal, schedule.clip, schedule.anneal, schedule.tolerance, schedule.eta],
+                             dtype=torch.float64)
+        memory, settings = storage.replay_update_inputs()
+        params = {name: p.detach() for name, p in self._named}  # aliases: the update lands in the parameters
+        m, v, t = self._state()
+        applied, after, scalars = self._graph(
+            self.net, params, dict(self.net.named_buffers()), m, v, t, slots, state, hyper, memory,
+            storage.final_value_inputs() if refresh else None, storage.recurrence.follow, identity, settings,
+            columns, obs_shape, kl_direction, betas, eps)
+        applied = int(applied)
+        last = min(applied, k - 1)  # the last applied step, or the one that failed
+        out = dict(zip(self.OUT_KEYS, scalars[last].unbind(), strict=True))
+        if applied:
+            step_count, beta, far_count = after.tolist()
+            schedule.step, schedule.beta = int(step_count), float(beta)
+            storage.set_far_count(int(far_count))
+            storage.c_max = schedule.c_max
+        # the learning rate of the last step tried, applied or not, as the eager steps leave it
+        lr = annealed(base_lr, schedule.step - (1 if applied == k else 0), lr_anneal)
         if isinstance(group["lr"], Tensor):
             group["lr"].fill_(lr)
         else:
             group["lr"] = lr
-        self._lr.fill_(lr)
-        schedule = buffer.schedule
-        beta = torch.tensor([schedule.beta])
-        c_max = torch.tensor([schedule.c_max])
-        memory, settings = storage.replay_update_inputs()
-        params = {name: p.detach() for name, p in self._named}  # aliases: the update lands in the parameters
-        buffers = dict(self.net.named_buffers())
-        m, v, t = self._state()
-        finite, values, far_delta, truncated = self._graph(
-            self.net, params, buffers, m, v, t, self._lr, slots, beta, c_max, memory, storage.recurrence.follow,
-            identity, settings, columns, obs_shape, kl_direction, betas, eps)
-        out = {key: value for key, value in zip(CORE_KEYS, values, strict=True) if key not in ("rho", "state_value")}
-        out["beta"], out["c_max"] = beta[0], c_max[0]
-        if not bool(finite):
-            return False, out
-        buffer.finish_replay_update(storage.replay_written(slots, far_delta, truncated))
-        return True, out
+        if applied and schedule.step % buffer.full_recompute_interval == 0:  # the periodic passes, as after an
+            buffer.refresh_statistics()                                        # eager step
+        elif applied and schedule.step % buffer.far_recount_interval == 0:
+            storage.recount_far()
+        return applied, out
 
 
 def _own_compiled_graph():
-    """`fused_step_graph` compiled for one `FusedVRACERStep`, with guards on its tensor arguments only.
+    """`fused_steps_graph` compiled for one `FusedVRACERStep`, with guards on its tensor arguments only.
 
     Why: the graph takes ~40 tensors, a module and a dozen constants; checking all of dynamo's guards before every
     call cost ~0.5 ms of a ~1.9 ms step (measured, loaded 2-core machine), more than the loss's arithmetic.  The
@@ -204,9 +280,9 @@ def _own_compiled_graph():
     optimizer's constants) is fixed for the life of one step object and checked by `FusedVRACERStep._fixed`.
     Dynamo keeps compiled graphs per code object, so each step object compiles its own copy of the function: two
     trainers with different networks can never share a graph whose module guards were dropped."""
-    code = fused_step_graph.__code__.replace()  # a new code object: its own dynamo cache
-    copy = types.FunctionType(code, fused_step_graph.__globals__, fused_step_graph.__name__,
-                              fused_step_graph.__defaults__, fused_step_graph.__closure__)
+    code = fused_steps_graph.__code__.replace()  # a new code object: its own dynamo cache
+    copy = types.FunctionType(code, fused_steps_graph.__globals__, fused_steps_graph.__name__,
+                              fused_steps_graph.__defaults__, fused_steps_graph.__closure__)
     options = {"assert_indirect_indexing": False,  # the sampler's slots are in range (as the eager gather's)
                "guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe}
     return torch.compile(copy, dynamic=False, options=options)

@@ -158,9 +158,9 @@ class VRACERTrainer:
     def step(self) -> TensorDictBase | dict[str, torch.Tensor]:
         """One gradient step; returns the loss's outputs (losses and diagnostics: a TensorDict, or a dict of the
         same keys from the fused step)."""
-        k = self.buffer.gradient_steps
         if self._fused is not None:
-            return self._fused_step(k)
+            return self._fused_steps(1)
+        k = self.buffer.gradient_steps
         for group, lr in zip(self.optimizer.param_groups, self.base_lr, strict=True):
             if isinstance(group["lr"], torch.Tensor):  # tensor lr: no recompilation of a compiled optimizer step
                 group["lr"].fill_(annealed(lr, k, self.lr_anneal))
@@ -185,15 +185,31 @@ class VRACERTrainer:
         self.steps_done += 1
         return out
 
-    def _fused_step(self, k: int) -> dict[str, torch.Tensor]:
-        """:meth:`step` as one compiled graph (`FusedVRACERStep`), with the same non-finite rules."""
-        finite, out = self._fused.step(annealed(self.base_lr[0], k, self.lr_anneal))
-        if not finite:
+    def take_steps(self, n: int) -> TensorDictBase | dict[str, torch.Tensor] | None:
+        """``n`` gradient steps (what `observe` said is owed); returns the last one's outputs (None for ``n = 0``).
+        The eager step `n` times, or the fused step's graphs, several steps each where the memory's periodic
+        passes allow (`FusedVRACERStep.block`; one at a time with ``on_nonfinite="skip"``)."""
+        out = None
+        if self._fused is None:
+            for _ in range(n):
+                out = self.step()
+            return out
+        while n > 0:
+            k = self._fused.block(n) if self.on_nonfinite == "stop" else 1
+            out = self._fused_steps(k)
+            n -= k
+        return out
+
+    def _fused_steps(self, k: int) -> dict[str, torch.Tensor]:
+        """``k`` steps as one graph (`FusedVRACERStep`), with the eager step's non-finite rules."""
+        applied, out = self._fused.steps(k, self.base_lr[0], self.lr_anneal)
+        self.steps_done += applied
+        if applied < k:  # step `applied` of the graph was not finite: nothing of it (or after it) was applied
             total = out["loss_policy"] + out["loss_value"] + out["loss_kl"]
             if self.on_nonfinite == "stop":
-                raise NonFiniteError("loss" if not torch.isfinite(total) else "gradient", k)
+                raise NonFiniteError("loss" if not torch.isfinite(total) else "gradient", self.buffer.gradient_steps)
             self.skipped_steps += 1
-        self.steps_done += 1
+            self.steps_done += 1
         return out
 
     @property
