@@ -156,6 +156,20 @@ def test_a_single_runs_checkpoint_resumes_inside_a_stack(tmp_path):
         assert summary["resumes"] == 1 and summary["episodes"] >= 110
 
 
+def test_a_stacked_run_learns_only_with_its_stack():
+    """A stacked run's learner is a view of the shared one: the loop's group update steps it, it does not alone."""
+    configs = [VRACERConfig(sensors="velocity", seed=s, episodes=10, out_dir="unused", **TINY) for s in (0, 1)]
+    group = StackedVRACERGroup(configs, task_of(configs[0]))
+    try:
+        with pytest.raises(TypeError, match="learns with its stack"):
+            group.members[0].update(TensorDict({}, []))
+        assert [m.algorithm for m in group.members] == ["vracer", "vracer"]
+        group.freeze(0)
+        assert group.live == {1}
+    finally:
+        group.close()
+
+
 def test_a_resumed_run_drops_the_episodes_in_flight(tmp_path):
     """The checkpoint holds steps of episodes in flight; a resumed run (alone or stacked: both go through
     `Run.resume_state`) restarts those episodes, so its memory starts without them.  Kept, they were spliced
