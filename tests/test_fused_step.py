@@ -166,6 +166,11 @@ def test_the_fused_step_refuses_what_it_cannot_run():
     decay = torch.optim.Adam(trainer.loss.actor_critic.parameters(), lr=0.1, weight_decay=0.1)
     with pytest.raises(ValueError, match="weight_decay"):
         FusedVRACERStep(trainer.loss, trainer.buffer, decay)
+    adam = torch.optim.Adam(trainer.loss.actor_critic.parameters(), lr=0.1)
+    sampler, trainer.buffer._sampler = trainer.buffer._sampler, object()
+    with pytest.raises(ValueError, match="DistinctUniformSampler"):
+        FusedVRACERStep(trainer.loss, trainer.buffer, adam)
+    trainer.buffer._sampler = sampler
     partial = torch.optim.Adam(list(trainer.loss.actor_critic.parameters())[:2], lr=0.1)
     with pytest.raises(ValueError, match="exactly the loss network's parameters"):
         FusedVRACERStep(trainer.loss, trainer.buffer, partial)

@@ -36,7 +36,7 @@ from torch.func import functional_call, grad_and_value
 from navrl.vracer.episode_storage import gather_minibatch, leaf_coefficients, update_replayed_slots
 from navrl.vracer.loss import VRACERLoss, vracer_core
 from navrl.vracer.refer import annealed, update_beta
-from navrl.vracer.replay import ReFERReplayBuffer
+from navrl.vracer.replay import DistinctUniformSampler, ReFERReplayBuffer
 from navrl.vracer.retrace import refresh_blocks_
 
 __all__ = ["FusedVRACERStep", "adam_update_", "fused_steps_graph"]
@@ -179,6 +179,10 @@ class FusedVRACERStep:
         if unsupported:
             raise ValueError(f"FusedVRACERStep runs plain Adam; this one sets {', '.join(unsupported)}: use the "
                              "eager step")
+        if not isinstance(buffer.sampler, DistinctUniformSampler):
+            raise ValueError("FusedVRACERStep gathers without bound checks, which only the memory's own "
+                             f"DistinctUniformSampler guarantees safe; this memory samples with "
+                             f"{type(buffer.sampler).__name__}: use the eager step")
         if steps_per_graph < 1:
             raise ValueError(f"steps_per_graph must be at least 1, got {steps_per_graph}")
         self.net = loss.actor_critic
