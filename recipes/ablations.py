@@ -131,7 +131,8 @@ def wake_table(results: Path) -> int:
     for key in dict.fromkeys((r["swimmer"], r["trained_on"]) for r in rows):
         cells = []
         for re in WAKE_SHARE_RE:
-            r = next((r for r in rows if (r["swimmer"], r["trained_on"], r["re"]) == (*key, re)), None)
+            wanted = (key[0], "same" if key[1] == "400" and re == 400.0 else key[1], re)  # trained there: the study
+            r = next((r for r in rows if (r["swimmer"], r["trained_on"], r["re"]) == wanted), None)
             cells.append("" if r is None else f"{r['success_mean_percent']:.1f}" + (
                 f" ± {r['success_std_percent']:.1f}" if r["success_std_percent"] is not None else "") + " %")
         m, s = PUBLISHED[key[0]]
