@@ -125,13 +125,13 @@ def wake_table(results: Path) -> int:
         writer.writerows({**r, "per_seed_percent": " ".join(f"{v:.2f}" for v in r["per_seed_percent"])}
                          for r in rows)
     how = {"none": "no training", "same": "trained on the wake it swims", "400": "trained at Re = 400",
-           "100+200+400": "trained on all three"}
+           "200": "trained at Re = 200", "100": "trained at Re = 100", "100+200+400": "trained on all three"}
     print("| swimmer | training | " + " | ".join(f"Re = {re:g}" for re in WAKE_SHARE_RE) + " | published (Re = 400) |")
     print("|---|---|" + "---|" * (len(WAKE_SHARE_RE) + 1))
     for key in dict.fromkeys((r["swimmer"], r["trained_on"]) for r in rows):
         cells = []
         for re in WAKE_SHARE_RE:
-            wanted = (key[0], "same" if key[1] == "400" and re == 400.0 else key[1], re)  # trained there: the study
+            wanted = (key[0], "same" if key[1] == f"{re:g}" else key[1], re)  # trained there: its study/ablation
             r = next((r for r in rows if (r["swimmer"], r["trained_on"], r["re"]) == wanted), None)
             cells.append("" if r is None else f"{r['success_mean_percent']:.1f}" + (
                 f" ± {r['success_std_percent']:.1f}" if r["success_std_percent"] is not None else "") + " %")

@@ -222,12 +222,13 @@ def wake_share(results: Path) -> list[dict]:
 
     One row per (swimmer, how it was trained, Re swum through) with the per-seed success in percent and its mean ±
     std: ``trained_on`` is ``"same"`` for a policy trained and evaluated on the same wake (the study at Re = 400,
-    the ``<swimmer>_re<Re>`` ablations at 100 and 200), ``"400"`` for the study's Re = 400 policies swum through
-    another wake unchanged, ``"100+200+400"`` for the velocity swimmers trained on the mixture, ``"none"`` for the
-    naive swimmer (its one deterministic evaluation per wake, 12,500 episodes, from each study's summary). Sources:
-    ``results/study_published/``, ``results/ablations/<swimmer>_re<Re>/``, ``results/reynolds/family/`` (velocity)
-    and ``results/reynolds/middle_rows/`` (the flow-blind and vorticity Re = 400 policies on the other wakes, when
-    evaluated). Rows whose source is not there yet are left out."""
+    the ``<swimmer>_re<Re>`` ablations at 100 and 200), ``"400"`` (``"100"``, ``"200"``) for policies trained on
+    that wake alone and swum through another unchanged, ``"100+200+400"`` for the velocity swimmers trained on the
+    mixture, ``"none"`` for the naive swimmer (its one deterministic evaluation per wake, 12,500 episodes, from each
+    study's summary). Sources: ``results/study_published/``, ``results/ablations/<swimmer>_re<Re>/``,
+    ``results/reynolds/family/`` (velocity) and ``results/reynolds/middle_rows/`` (the flow-blind and vorticity
+    policies of the study and of the ablations on the other wakes, when evaluated). Rows whose source is not there
+    yet are left out."""
     import json
 
     results = Path(results)
@@ -256,8 +257,8 @@ def wake_share(results: Path) -> list[dict]:
                 naive[re] = 100 * json.loads((folder / "summary.json").read_text())["naive"]["success_rate"]
     for source in (results / "reynolds" / "family", results / "reynolds" / "middle_rows"):
         for r in _success_csv(source / "success_vs_re.csv"):
-            if r["re"] not in WAKE_SHARE_RE or (r["trained_on"] == "400" and r["re"] == 400.0):
-                continue  # another wake, or the study's own row (read from the study itself above)
+            if r["re"] not in WAKE_SHARE_RE or r["trained_on"] == f"{r['re']:g}":
+                continue  # another wake, or a policy on its own wake (read from its study or ablation above)
             add(r["swimmer"], r["trained_on"], r["re"], [r["percent"]])
     rows = [{"swimmer": "naive", "trained_on": "none", "re": re, "runs": 1, "per_seed_percent": [v],
              "success_mean_percent": v, "success_std_percent": None} for re, v in sorted(naive.items())]
@@ -266,5 +267,5 @@ def wake_share(results: Path) -> list[dict]:
         rows.append({"swimmer": swimmer, "trained_on": trained_on, "re": re, "runs": len(values),
                      "per_seed_percent": values, "success_mean_percent": m, "success_std_percent": s})
     order = {"naive": 0, "flow_blind": 1, "vorticity": 2, "velocity": 3}
-    trained = {"none": 0, "same": 1, "400": 2, "100+200+400": 3}
+    trained = {"none": 0, "same": 1, "400": 2, "200": 3, "100": 4, "100+200+400": 5}
     return sorted(rows, key=lambda r: (order.get(r["swimmer"], 9), trained.get(r["trained_on"], 9), r["re"]))

@@ -359,13 +359,14 @@ def fig_ablation_curves(panels: list[tuple[dict, dict, dict]]) -> Figure:
 
 def fig_wake_share(rows: list[dict]) -> Figure:
     """Success against the wake's Re for the four swimmers (`navrl.studies.ablations.wake_share`): one colour per
-    swimmer; solid, trained on the wake swum through; dashed, the Re = 400 policies unchanged; dotted, velocity
-    swimmers trained on the three wakes at once; seeds as dots, mean ± std as bars; the published Re = 400 values as
-    stars."""
+    swimmer; solid, trained on the wake swum through; dashed (dash-dotted), the Re = 400 (Re = 100) policies
+    unchanged; dotted, velocity swimmers trained on the three wakes at once; seeds as dots, mean ± std as bars;
+    the published Re = 400 values as stars."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.8, 4.4))
     colors = dict(zip(("naive", "flow_blind", "vorticity", "velocity"), plt.get_cmap("tab10").colors, strict=False))
     styles = {"none": ("-", "no training"), "same": ("-", "trained on it"), "400": ("--", "trained at Re = 400"),
+              "200": ((0, (5, 1, 1, 1)), "trained at Re = 200"), "100": ("-.", "trained at Re = 100"),
               "100+200+400": (":", "trained on all three")}
     for key in dict.fromkeys((r["swimmer"], r["trained_on"]) for r in rows):
         mine = sorted((r for r in rows if (r["swimmer"], r["trained_on"]) == key), key=lambda r: r["re"])
@@ -374,8 +375,10 @@ def fig_wake_share(rows: list[dict]) -> Figure:
         c = colors.get(swimmer, "k")
         for r in mine:
             ax.plot([r["re"]] * len(r["per_seed_percent"]), r["per_seed_percent"], ".", color=c, alpha=0.35, ms=4)
-        if trained_on == "400":  # the Re = 400 policies' curve runs through their own wake's point
-            mine += [r for r in rows if (r["swimmer"], r["trained_on"], r["re"]) == (swimmer, "same", 400.0)]
+        if trained_on in ("100", "200", "400"):  # one wake's policies: the curve runs through their own point
+            own = float(trained_on)
+            mine += [r for r in rows if (r["swimmer"], r["trained_on"], r["re"]) == (swimmer, "same", own)]
+            mine.sort(key=lambda r: r["re"])
         ax.errorbar([r["re"] for r in mine], [r["success_mean_percent"] for r in mine],
                     yerr=[r["success_std_percent"] or 0 for r in mine], fmt="o", ls=ls, color=c, capsize=3, ms=4,
                     label=f"{LABELS.get(swimmer, swimmer)}, {how}")
