@@ -174,3 +174,21 @@ def test_the_fused_step_refuses_what_it_cannot_run():
     partial = torch.optim.Adam(list(trainer.loss.actor_critic.parameters())[:2], lr=0.1)
     with pytest.raises(ValueError, match="exactly the loss network's parameters"):
         FusedVRACERStep(trainer.loss, trainer.buffer, partial)
+
+
+def test_a_graph_of_steps_never_straddles_a_periodic_pass():
+    """The memory recounts its far steps every 7 steps and recomputes everything every 15 here: a 4-step graph is
+    taken only when neither falls before its last step, and never for fewer than 4 owed steps."""
+    trainer = _trainer(True, compile_graph=False)
+    fused, schedule = trainer._fused, trainer.buffer.schedule
+    taken = []
+    for done in range(30):
+        schedule.step = done
+        taken.append(fused.block(10))
+    blocked = [d for d, k in enumerate(taken) if k == 4]
+    assert blocked and all(k in (1, 4) for k in taken)
+    for d in blocked:  # no multiple of 7 or 15 among the counts after its first three steps
+        assert not any(c % 7 == 0 or c % 15 == 0 for c in range(d + 1, d + 4))
+    assert taken[0] == 4 and taken[4] == 1 and taken[3] == 4  # counts 1..4 fine; 5..8 holds 7
+    schedule.step = 0
+    assert fused.block(3) == 1
