@@ -101,6 +101,7 @@ def _train(runs: list[Run], task: NavigationConfig, make_group: GroupFactory, sh
 
     # 1. the learners: networks, memories, losses and optimisers
     group = make_group([run.cfg for run in runs], task)
+    members: list[_Member] = []
     try:
         members = [_Member(i, run, learner) for i, (run, learner) in enumerate(zip(runs, group.members, strict=True))]
         for m in members:
@@ -111,7 +112,7 @@ def _train(runs: list[Run], task: NavigationConfig, make_group: GroupFactory, sh
             _start(m, group, show and len(members) == 1)
         return _loop(members, group, show, position)
     finally:
-        for m in members if "members" in locals() else []:
+        for m in members:
             if m.collector is not None:
                 m.collector.shutdown()
         group.close()

@@ -207,11 +207,10 @@ class FusedVRACERStep:
             m[name], v[name], t[name] = state["exp_avg"], state["exp_avg_sq"], state["step"]
         return m, v, t
 
-    def _fixed(self, storage, group: dict) -> tuple:
+    def _fixed(self, storage, group: dict, settings: tuple) -> tuple:
         """What the graph was compiled for besides tensors; its guards do not check it (see `_own_compiled_graph`),
         so this does, on every call."""
         c = storage.columns
-        settings = storage.replay_update_inputs()[1]
         constants = (storage.recurrence.identity, tuple(c[k] for k in ("observation", "action", "loc", "scale")),
                      storage.obs_shape, self.loss.kl_direction, tuple(group["betas"]), float(group["eps"]),
                      storage.value_fn is not None, tuple(x for x in settings if not isinstance(x, Tensor)))
@@ -242,12 +241,12 @@ class FusedVRACERStep:
         storage = buffer.storage
         slots = torch.stack([buffer.sampler.sample(storage, buffer.batch_size)[0] for _ in range(k)])  # the draws
         group = self.optimizer.param_groups[0]
-        identity, columns, obs_shape, kl_direction, betas, eps, refresh = self._fixed(storage, group)[:7]
+        memory, settings = storage.replay_update_inputs()
+        identity, columns, obs_shape, kl_direction, betas, eps, refresh = self._fixed(storage, group, settings)[:7]
         schedule = buffer.schedule
         state = torch.tensor([schedule.step, schedule.beta, storage.far_count, len(storage)], dtype=torch.float64)
         hyper = torch.tensor([base_lr, lr_anneal, schedule.clip, schedule.anneal, schedule.tolerance, schedule.eta],
                              dtype=torch.float64)
-        memory, settings = storage.replay_update_inputs()
         params = {name: p.detach() for name, p in self._named}  # aliases: the update lands in the parameters
         m, v, t = self._state()
         applied, after, scalars = self._graph(
