@@ -53,8 +53,7 @@ def test_trains_resumes_after_sigkill_exports_and_evaluates(tmp_path, algorithm)
             break
         time.sleep(0.2)
     assert proc.poll() is None, f"the run ended before it could be killed: {proc.stderr.read().decode()[-2000:]}"
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGKILL)
+    proc.send_signal(signal.SIGKILL)  # at once: on an idle machine PPO reaches its budget within a second more
     proc.wait()
     killed = load_checkpoint(ckpt)
     assert killed["config"]["algorithm"] == killed["policy"]["algorithm"] == algorithm
