@@ -39,7 +39,7 @@ print(json.dumps([s["gradient_steps_per_second"] for s in summaries]))
 def single(tree: Path, episodes: int, out: str) -> float:
     cmd = [sys.executable, str(tree / "recipes/train_velocity.py"), "--episodes", str(episodes), "--workers", "0",
            "--eval-every", str(10**9), "--final-eval-episodes", "100", "--warmup-frames", "2048", "--out-dir", out,
-           "--no-progress"]
+           "--no-progress", "--threads", "1"]  # one thread in both trees (the default became 2 with issue 27)
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
     subprocess.run(cmd, env=env, check=True, capture_output=True, cwd=tree)
     return json.loads((Path(out) / "velocity_seed0" / "summary.json").read_text())["gradient_steps_per_second"]

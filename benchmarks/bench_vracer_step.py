@@ -189,10 +189,13 @@ def main(argv=None):
 
         for name in ("V-RACER compiled loss+buffer, fused Adam",
                      "V-RACER fused, a run's batch (128 steps, 4 per graph)"):
+            fn = fns[name]
+            calls = max(1, args.profile // getattr(fn, "steps", 1))  # a batch variant takes `steps` steps a call
+            steps = calls * getattr(fn, "steps", 1)
             with profile(activities=[ProfilerActivity.CPU]) as prof:
-                for _ in range(args.profile):
-                    fns[name]()
-            print(f"\n{name}: {args.profile} steps, self CPU time per op (per step: divide by {args.profile})")
+                for _ in range(calls):
+                    fn()
+            print(f"\n{name}: {steps} steps, self CPU time per op (per step: divide by {steps})")
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
 
 

@@ -75,8 +75,10 @@ class RunConfig:
     name: str = field(default="", metadata={"help": "run name (default: <sensors>_seed<seed>)"})
     resume: bool = field(default=False, metadata={"help": "continue the run in <out_dir>/<name> from its checkpoint"})
     device: str = field(default="cpu", metadata={"help": "learner device (cpu or cuda)"})
-    threads: int = field(default=1, metadata={"help": "torch threads of the learner (the small MLP is overhead-"
-                                                     "bound; more threads next to busy collectors thrash)"})
+    threads: int = field(default=2, metadata={"help": "torch threads of the learner (at most the machine's cores; "
+                                                     "2: a single run's learner takes both cores of two, its "
+                                                     "collector's process is mostly idle; studies that run one "
+                                                     "process per core pass 1)"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
     @property

@@ -127,7 +127,10 @@ def make_collector(cfg: RunConfig, policy, seed: int):
         base = seed + RESTART_SEED_STRIDE * generation
         env_fns = [partial(worker_env, make_env, trainer_pid, cfg.sensors, cfg.envs_per_worker, base + 1000 * (w + 1),
                            **env_kw) for w in range(cfg.workers)]
-        return cls(env_fns, policy, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)}, **kwargs)
+        # num_threads: this process keeps the threads the loop gave it (``--threads``); left out, TorchRL sets it to
+        # its threads minus the workers, one on two cores.  Each worker process keeps one thread.
+        return cls(env_fns, policy, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+                   num_threads=torch.get_num_threads(), num_sub_threads=1, **kwargs)
 
     return LocalCollectorGroup(build, max_restarts=cfg.max_restarts, name=cfg.run_name)
 

@@ -143,7 +143,7 @@ class SingleLearner:
         return {}
 
     def summary_extras(self, phases: dict[str, float]) -> dict:
-        return {}
+        return {"phase_seconds": dict(phases)}  # collect (waiting for a batch), learn, after_batch (logs, evaluation)
 
     def close(self) -> None:
         pass

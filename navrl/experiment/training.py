@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import os
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -97,7 +98,7 @@ class _Member:
 
 def _train(runs: list[Run], task: NavigationConfig, make_group: GroupFactory, show: bool, position: int
            ) -> list[dict]:
-    torch.set_num_threads(runs[0].cfg.threads)
+    torch.set_num_threads(max(1, min(runs[0].cfg.threads, os.cpu_count() or 1)))
 
     # 1. the learners: networks, memories, losses and optimisers
     group = make_group([run.cfg for run in runs], task)
