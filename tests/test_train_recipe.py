@@ -150,3 +150,25 @@ def test_stop_at_success_ends_the_run_after_the_evaluation_that_reaches_it(tmp_p
     summary = train(cfg)
     assert summary["stopped_by"].startswith("success: 100.0% at the evaluation of episode")
     assert 60 <= summary["episodes"] < 90, "stopped at the batch after the second evaluation"
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two cores")
+def test_the_learner_keeps_the_threads_asked_for_beside_a_collector_process(tmp_path, monkeypatch):
+    """TorchRL's multi-process collector sets its process to (threads - workers) unless told: the learner of a
+    run with --threads 2 and one worker would train on one thread.  Pinned: each update sees the threads asked for,
+    and the summary records where the loop's time went."""
+    import navrl.experiment.learner as learner_module
+
+    seen = []
+    real = learner_module.VRACERLearner.update
+
+    def update(self, data):
+        seen.append(torch.get_num_threads())
+        return real(self, data)
+
+    monkeypatch.setattr(learner_module.VRACERLearner, "update", update)
+    cfg = VRACERConfig(sensors="velocity", out_dir=str(tmp_path), **{**TINY, "episodes": 40, "workers": 1,
+                                                                      "threads": 2})
+    summary = train(cfg)
+    assert seen and set(seen) == {2}
+    assert set(summary["phase_seconds"]) == {"collect", "learn", "after_batch"}
