@@ -30,7 +30,7 @@ import json, sys
 from navrl.experiment import config, stacked_runs
 base = getattr(config, "VRACERConfig", None) or config.SwimmerConfig
 cfg = base(sensors="velocity", episodes={episodes}, eval_every=10**9, final_eval_episodes=100, out_dir={out!r},
-           warmup_frames=2048, progress=False)
+           warmup_frames=2048, progress=False, threads=1)
 summaries = stacked_runs.train_many(stacked_runs.configs_for_seeds(cfg, list(range({stack}))))
 print(json.dumps([s["gradient_steps_per_second"] for s in summaries]))
 """
