@@ -24,6 +24,7 @@ import time
 import torch
 from tensordict import TensorDict
 
+from navrl.vracer.fused_step import FusedVRACERStep
 from navrl.vracer.learner import VRACERTrainer
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import make_actor_critic
@@ -56,7 +57,7 @@ def synthetic_batch(n_envs: int, steps: int, episode_steps: int, obs_dim: int, a
 
 
 def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fused: bool = False,
-                   steps_per_call: int = 1):
+                   steps_per_call: int = 1, cpp_wrapper: bool = True, steps_per_graph: int = 4):
     ac = make_actor_critic(args.obs_dim, args.action_dim, activation=args.activation)
     buffer = ReFERReplayBuffer(args.memory, batch_size=args.batch, max_episode_steps=args.episode_steps,
                                value_network=ac.value, obs_normalizer=ac.net.normalizer, compile=compile_buffer)
@@ -68,6 +69,9 @@ def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fu
     if adam == "compiled":
         optimizer.step = torch.compile(optimizer.step)
     trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0, fused=fused)
+    if fused and (not cpp_wrapper or steps_per_graph != 4):  # the fused step's other host code / graph length
+        trainer._fused = FusedVRACERStep(loss, buffer, optimizer, cpp_wrapper=cpp_wrapper,
+                                         steps_per_graph=steps_per_graph)
     if steps_per_call == 1:
         return trainer.step
     step = lambda: trainer.take_steps(steps_per_call)  # noqa: E731
@@ -171,6 +175,9 @@ def main(argv=None):
             "V-RACER fused: gather..Adam one graph, 1 step": make_full_step(args, True, True, "fused", True),
             "V-RACER fused, a run's batch (128 steps, 4 per graph)": make_full_step(args, True, True, "fused", True,
                                                                                     128),
+            "  the same, Python host code (cpp_wrapper off)": make_full_step(args, True, True, "fused", True, 128,
+                                                                             cpp_wrapper=False),
+            "  the same, 8 steps per graph": make_full_step(args, True, True, "fused", True, 128, steps_per_graph=8),
         }
         for fn in variants.values():
             for _ in range(3):

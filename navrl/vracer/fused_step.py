@@ -156,6 +156,11 @@ class FusedVRACERStep:
         steps_per_graph: ``k`` of the graph that takes several steps (a second graph takes one: for the steps
             before a periodic pass of the memory, which runs on the host between graphs, and for the rest of a
             batch's steps).
+        cpp_wrapper: compile the graph's host code (the calls of its kernels and matrix products, its buffer
+            allocations) to C++ as well as its kernels (inductor's ``cpp_wrapper``).  Inductor's default Python
+            host code for this graph is ~100 calls and ~400 allocations a step: ~0.44 ms of a ~2 ms step under
+            the profiler (one thread), which the C++ host code removes (`benchmarks/bench_vracer_step.py` times
+            both).  It costs a longer first compilation.
 
     `steps` returns ``(applied, out)``: how many of the asked steps were applied (fewer: the next one was not
     finite, and nothing of it or after it was applied, memory included) and the scalars of the last applied step
@@ -167,7 +172,7 @@ class FusedVRACERStep:
                 "policy_scale", "beta", "c_max")
 
     def __init__(self, loss: VRACERLoss, buffer: ReFERReplayBuffer, optimizer: torch.optim.Optimizer,
-                 compile: bool = True, steps_per_graph: int = 4):
+                 compile: bool = True, steps_per_graph: int = 4, cpp_wrapper: bool = True):
         if loss.stack is not None:
             raise ValueError("FusedVRACERStep is a single run's step; stacked runs step with StackedVRACER")
         if not isinstance(optimizer, torch.optim.Adam) or len(optimizer.param_groups) != 1:
@@ -192,7 +197,7 @@ class FusedVRACERStep:
         self.loss, self.buffer, self.optimizer = loss, buffer, optimizer
         self.steps_per_graph = int(steps_per_graph)
         self._named = [(names[id(p)], p) for p in group["params"]]
-        self._graph = _own_compiled_graph() if compile else fused_steps_graph
+        self._graph = _own_compiled_graph(cpp_wrapper) if compile else fused_steps_graph
         self._constants: tuple | None = None
 
     def _state(self) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
@@ -274,7 +279,7 @@ class FusedVRACERStep:
         return applied, out
 
 
-def _own_compiled_graph():
+def _own_compiled_graph(cpp_wrapper: bool = True):
     """`fused_steps_graph` compiled for one `FusedVRACERStep`, with guards on its tensor arguments only.
 
     Why: the graph takes ~40 tensors, a module and a dozen constants; checking all of dynamo's guards before every
@@ -287,5 +292,6 @@ def _own_compiled_graph():
     copy = types.FunctionType(code, fused_steps_graph.__globals__, fused_steps_graph.__name__,
                               fused_steps_graph.__defaults__, fused_steps_graph.__closure__)
     options = {"assert_indirect_indexing": False,  # the sampler's slots are in range (as the eager gather's)
-               "guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe}
+               "guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe,
+               "cpp_wrapper": cpp_wrapper}  # the host code in C++ too (see FusedVRACERStep)
     return torch.compile(copy, dynamic=False, options=options)
