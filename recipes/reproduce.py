@@ -5,6 +5,7 @@
     OMP_NUM_THREADS=1 python recipes/reproduce.py --quick         # every output in < 15 min on 2 cores (small budget)
     python recipes/reproduce.py --swimmers velocity --seeds 3 --episodes 5000 --out results/velocity_only
     python recipes/reproduce.py --resume                          # continue an interrupted study
+    python recipes/reproduce.py --seeds 2; then --seeds 5 --resume  # a study a few seeds a sitting (see below)
     python recipes/reproduce.py --letter-vracer --out results/paper   # the letter's V-RACER values (lr, N, N_min, F)
     python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.studies.ray_sweep)
 
@@ -22,6 +23,11 @@ per run), `swimmers.csv` (mean +- std over seeds beside the letter's and the pub
 `training_episodes.npz` and `periodic_evaluations.csv` (what is committed of the runs:
 `navrl.experiment.export.export_run_outputs`), and `runs/` (the training runs: checkpoints, policies, TensorBoard
 logs; large, git-ignored).
+
+`--resume` continues the runs in `<out>/runs/` and also takes, as finished, every run that has no folder there but
+whose committed outputs `<out>` holds (an earlier sitting's policy, run summary and training episodes: its
+`runs/` is gone): so a study longer than a sitting is trained a few seeds at a time, its outputs committed after
+each, e.g. `--seeds 2`, then `--seeds 4 --resume`, then `--seeds 5 --resume`.
 
 The script is the study's story; what each step is built from lives in `navrl.studies.study` (runs, training,
 evaluation, tables), `navrl.studies.figures` (the figures) and `navrl.studies.wake_analysis` (the wake's
@@ -63,6 +69,7 @@ from navrl.studies.study import (
     parse_overrides,
     print_table,
     representative_runs,
+    runs_to_train,
     save_figure,
     study_configs,
     success_table,
@@ -148,7 +155,8 @@ def main(argv: list[str] | None = None) -> dict:
           f"{sum(map(len, configs.values()))} "
           f"runs of {args.episodes:,} episodes", flush=True)
     try:
-        train_walls = train_study(configs, args.backend, args.ray_address, processes=args.processes)
+        train_walls = train_study(runs_to_train(configs, runs_dir), args.backend, args.ray_address,
+                                  processes=args.processes)
     except (ImportError, RuntimeError) as err:  # Ray missing (the message names the extra), or runs that failed
         raise SystemExit(f"error: {err}") from err
     t_train = time.perf_counter()

@@ -96,6 +96,37 @@ def test_minimal_study_writes_every_output(tmp_path):
         reproduce.main(["--out", str(out), *TINY])
 
 
+def test_a_study_resumes_from_its_committed_outputs_a_few_seeds_at_a_time(tmp_path):
+    """A study whose runs/ is gone (another session) goes on from what it committed: --seeds 2 --resume restores
+    seed 0 from policies/, run_summaries/ and training_episodes.npz as finished (not trained again) and trains
+    seed 1; the outputs then hold both, seed 0's unchanged."""
+    import shutil
+
+    out = tmp_path / "results"
+    one = [a if a != "2" else "1" for a in TINY]  # --seeds 1
+    first = reproduce.main(["--out", str(out), "--swimmers", "velocity", *one])
+    assert [r["seed"] for r in first["runs"]] == [0]
+    policy = (out / "policies" / "velocity_seed0.pt").read_bytes()
+    run_summary = json.loads((out / "run_summaries" / "velocity_seed0.json").read_text())
+    returns = np.load(out / "training_episodes.npz")["velocity_seed0/returns"]
+    shutil.rmtree(out / "runs")  # what a new session finds: the committed outputs only
+
+    second = reproduce.main(["--out", str(out), "--swimmers", "velocity", *TINY, "--resume"])
+    assert [r["seed"] for r in second["runs"]] == [0, 1]
+    assert not (out / "runs" / "velocity_seed0" / "checkpoint.pt").exists()  # restored, not trained again
+    assert (out / "runs" / "velocity_seed1" / "checkpoint.pt").exists()
+    assert (out / "policies" / "velocity_seed0.pt").read_bytes() == policy
+    assert json.loads((out / "run_summaries" / "velocity_seed0.json").read_text()) == run_summary
+    episodes = np.load(out / "training_episodes.npz")
+    np.testing.assert_array_equal(episodes["velocity_seed0/returns"], returns)
+    assert episodes["velocity_seed1/returns"].shape == (second["runs"][1]["training_episodes"],)
+    # the same policy on the same common episodes in the same process: the same success
+    assert second["runs"][0]["success_rate"] == pytest.approx(first["runs"][0]["success_rate"], abs=1e-6)
+    with open(out / "periodic_evaluations.csv") as fh:
+        assert {e["run"] for e in csv.DictReader(fh)} == {"velocity_seed0", "velocity_seed1"}
+    assert second["swimmers"]["velocity"]["runs"] == 2
+
+
 def test_convection_speed_of_a_travelling_street():
     """A synthetic street travelling at 0.85 U∞ (wavelength 0.85 T) is measured at 0.85 by both methods."""
     period, speed = 4.47, 0.85

@@ -7,6 +7,7 @@ learner: the payload names its ``algorithm`` and `navrl.policies.build_policy` r
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import torch
@@ -92,7 +93,6 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
     Returns the written paths, relative to `dest`.
     """
     import csv
-    import shutil
 
     import numpy as np
 
@@ -104,11 +104,10 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
         run = runs_dir / name
         shutil.copyfile(run / "policy.pt", dest / "policies" / f"{name}.pt")
         shutil.copyfile(run / "summary.json", dest / "run_summaries" / f"{name}.json")
-        record = load_checkpoint(run / "checkpoint.pt", kind="training")["record"]
+        record = run_record(run)
         for key, dtype in (("returns", np.float32), ("success", np.bool_), ("failure", np.int8)):
             arrays[f"{name}/{key}"] = record[key].numpy().astype(dtype)  # EpisodeRecord.state_dict: one tensor
-        rows += [(name, step, value) for step, value in tensorboard_scalars(runs_dir / "tensorboard" / name,
-                                                                            "eval/success_rate")]
+        rows += [(name, step, value) for step, value in run_evaluations(runs_dir, name)]
     np.savez_compressed(dest / "training_episodes.npz", **arrays)
     with open(dest / "periodic_evaluations.csv", "w", newline="") as fh:
         w = csv.writer(fh)
@@ -116,6 +115,74 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
         w.writerows((n, s, f"{v:.5f}") for n, s, v in rows)
     return {"policies": "policies/", "run_summaries": "run_summaries/", "training_episodes": "training_episodes.npz",
             "periodic_evaluations": "periodic_evaluations.csv"}
+
+
+#: what a run folder restored from a study's committed outputs holds besides ``policy.pt`` and ``summary.json``
+#: (`restore_run_outputs`): its training episodes and periodic evaluations, in place of a checkpoint and
+#: TensorBoard files
+RESTORED = "restored_outputs.npz"
+
+
+def restore_run_outputs(dest: str | Path, runs_dir: str | Path, name: str) -> bool:
+    """Rebuild the finished run ``name`` in ``runs_dir`` from what `export_run_outputs` committed of it under
+    ``dest`` (an earlier session's study whose ``runs/`` is gone), so that the study evaluates, draws and exports it
+    beside runs trained now; returns False (and writes nothing) if ``dest`` does not hold all of it: its policy,
+    its summary and its training episodes.  The restored folder has no checkpoint: it cannot be trained further."""
+    import csv
+
+    import numpy as np
+
+    dest, run = Path(dest), Path(runs_dir) / name
+    policy, summary = dest / "policies" / f"{name}.pt", dest / "run_summaries" / f"{name}.json"
+    episodes, evaluations = dest / "training_episodes.npz", dest / "periodic_evaluations.csv"
+    if not (policy.exists() and summary.exists() and episodes.exists()):
+        return False
+    with np.load(episodes) as data:
+        if f"{name}/returns" not in data.files:
+            return False
+        arrays = {key: data[f"{name}/{key}"] for key in ("returns", "success", "failure")}
+    steps, values = [], []
+    if evaluations.exists():
+        with open(evaluations, newline="") as fh:
+            for row in csv.DictReader(fh):
+                if row["run"] == name:
+                    steps.append(int(row["training_episode"]))
+                    values.append(float(row["eval_success_rate"]))
+    run.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(policy, run / "policy.pt")
+    shutil.copyfile(summary, run / "summary.json")
+    np.savez(run / RESTORED, **arrays, eval_steps=np.asarray(steps, np.int64),
+             eval_values=np.asarray(values, np.float64))
+    return True
+
+
+def is_restored(run_dir: str | Path) -> bool:
+    """Whether the run folder was rebuilt from committed outputs (`restore_run_outputs`) rather than trained here."""
+    return (Path(run_dir) / RESTORED).exists()
+
+
+def run_record(run_dir: str | Path) -> dict[str, torch.Tensor]:
+    """A finished run's training episodes (``returns``, ``success``, ``failure``: one entry per episode), from its
+    checkpoint or, for a restored run, from its restored outputs."""
+    run_dir = Path(run_dir)
+    if is_restored(run_dir):
+        import numpy as np
+
+        with np.load(run_dir / RESTORED) as data:
+            return {key: torch.from_numpy(data[key]) for key in ("returns", "success", "failure")}
+    return load_checkpoint(run_dir / "checkpoint.pt", kind="training")["record"]
+
+
+def run_evaluations(runs_dir: str | Path, name: str) -> list[tuple[int, float]]:
+    """(training episode, success rate) of a run's periodic evaluations, from its TensorBoard files or, for a
+    restored run, from its restored outputs."""
+    runs_dir = Path(runs_dir)
+    if is_restored(runs_dir / name):
+        import numpy as np
+
+        with np.load(runs_dir / name / RESTORED) as data:
+            return [(int(s), float(v)) for s, v in zip(data["eval_steps"], data["eval_values"], strict=True)]
+    return tensorboard_scalars(runs_dir / "tensorboard" / name, "eval/success_rate")
 
 
 def tensorboard_scalars(log_dir: Path, tag: str) -> list[tuple[int, float]]:

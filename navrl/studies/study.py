@@ -23,10 +23,9 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from envs.navigation import NavigationConfig, NavigationEnv, task_name, task_record
-from navrl.experiment.checkpoint import load_checkpoint
 from navrl.experiment.config import EVAL_SEED, VRACERConfig
 from navrl.experiment.evaluation import EXIT_SIDES, EvaluationResult, evaluate, evaluation_swimmers
-from navrl.experiment.export import env_for, load_policy, tensorboard_scalars
+from navrl.experiment.export import env_for, is_restored, load_policy, restore_run_outputs, run_evaluations, run_record
 from navrl.experiment.monitor import ResumableTensorboardLogger
 from navrl.experiment.policies import naive_policy
 from navrl.experiment.schedule import plan_processes, train_in_processes
@@ -34,8 +33,8 @@ from navrl.experiment.schedule import plan_processes, train_in_processes
 from .published_results import LABELS, SWIMMERS, letter_for, published_for
 
 __all__ = ["evaluate_naive", "evaluate_policy_file", "evaluate_runs", "evaluation_curves", "finite", "make_study_dirs",
-           "mean_std", "parse_overrides", "print_table", "representative_runs", "save_figure", "study_configs",
-           "success_table", "summarize", "train_study", "versus_published", "write_tables"]
+           "mean_std", "parse_overrides", "print_table", "representative_runs", "runs_to_train", "save_figure",
+           "study_configs", "success_table", "summarize", "train_study", "versus_published", "write_tables"]
 
 #: per swimmer, its runs' evaluations: (config, result) for each seed
 Evaluations = dict[str, list[tuple[VRACERConfig, EvaluationResult]]]
@@ -78,7 +77,13 @@ def study_configs(args: argparse.Namespace) -> dict[str, list[VRACERConfig]]:
 def make_study_dirs(out: Path, configs: dict[str, list[VRACERConfig]], resume: bool) -> Path:
     """Create ``<out>/figures`` and ``<out>/runs`` (git-ignored: checkpoints are too large to commit); returns the
     runs folder.  Raises `FileExistsError` if runs of this study are there already and `resume` is not set, so a
-    second study never overwrites the first by accident."""
+    second study never overwrites the first by accident.
+
+    With `resume`, a run that has no folder in ``runs/`` but whose outputs ``<out>`` holds (an earlier session's,
+    committed by `export_run_outputs`: its policy, summary and training episodes) is restored from them as a
+    finished run (`restore_run_outputs`): the study evaluates and draws it beside the runs it trains, and
+    `runs_to_train` leaves it out.  So a study too long for one sitting can be trained a few seeds at a time
+    (``--seeds 2``, then ``--seeds 4 --resume``, then ``--seeds 5 --resume``), committing its outputs each time."""
     runs_dir = out / "runs"
     existing = [c.run_name for cfgs in configs.values() for c in cfgs if (runs_dir / c.run_name).exists()]
     if existing and not resume:
@@ -87,7 +92,17 @@ def make_study_dirs(out: Path, configs: dict[str, list[VRACERConfig]], resume: b
     (out / "figures").mkdir(parents=True, exist_ok=True)
     runs_dir.mkdir(parents=True, exist_ok=True)
     (runs_dir / ".gitignore").write_text("# training runs: checkpoints and logs, too large to commit\n*\n")
+    if resume:
+        restored = [c.run_name for cfgs in configs.values() for c in cfgs
+                    if not (runs_dir / c.run_name).exists() and restore_run_outputs(out, runs_dir, c.run_name)]
+        if restored:
+            print(f"restored from {out}'s committed outputs, finished: {', '.join(restored)}", flush=True)
     return runs_dir
+
+
+def runs_to_train(configs: dict[str, list[VRACERConfig]], runs_dir: Path) -> dict[str, list[VRACERConfig]]:
+    """The configs less the runs restored from committed outputs (finished, and without a checkpoint to train)."""
+    return {s: [c for c in cfgs if not is_restored(runs_dir / c.run_name)] for s, cfgs in configs.items()}
 
 
 def train_study(configs: dict[str, list[VRACERConfig]], backend: str, ray_address: str | None,
@@ -135,7 +150,7 @@ def evaluate_runs(configs: dict[str, list[VRACERConfig]], runs_dir: Path, episod
             run_dir = runs_dir / cfg.run_name
             res = evaluate_policy_file(run_dir / "policy.pt", episodes, task)
             summary = json.loads((run_dir / "summary.json").read_text())
-            returns = load_checkpoint(run_dir / "checkpoint.pt", kind="training")["record"]["returns"]
+            returns = run_record(run_dir)["returns"]
             evals.setdefault(swimmer, []).append((cfg, res))
             records.setdefault(swimmer, []).append((cfg.seed, returns))
             tt = res.trip_time_stats()["mean"]
@@ -181,10 +196,10 @@ def representative_runs(
 
 def evaluation_curves(configs: dict[str, list[VRACERConfig]], runs_dir: Path
                       ) -> dict[str, list[tuple[int, list[tuple[int, float]]]]]:
-    """Each run's periodic-evaluation success rate read back from its TensorBoard files: per swimmer, (seed,
-    [(training episode, success rate), ...]) for every seed."""
-    return {swimmer: [(cfg.seed, tensorboard_scalars(runs_dir / "tensorboard" / cfg.run_name, "eval/success_rate"))
-                      for cfg in cfgs] for swimmer, cfgs in configs.items()}
+    """Each run's periodic-evaluation success rate read back from its TensorBoard files (or restored outputs): per
+    swimmer, (seed, [(training episode, success rate), ...]) for every seed."""
+    return {swimmer: [(cfg.seed, run_evaluations(runs_dir, cfg.run_name)) for cfg in cfgs]
+            for swimmer, cfgs in configs.items()}
 
 
 # ---------------------------------------------------------------------------------------------------- outputs
