@@ -160,7 +160,7 @@ class FusedVRACERStep:
             allocations) to C++ as well as its kernels (inductor's ``cpp_wrapper``).  Inductor's default Python
             host code for this graph is ~100 calls and ~400 allocations a step: ~0.44 ms of a ~2 ms step under
             the profiler (one thread), which the C++ host code removes (`benchmarks/bench_vracer_step.py` times
-            both).  It costs a longer first compilation.
+            both).  Its first compilation takes as long (104 against 105 s with a cold cache, measured).
 
     `steps` returns ``(applied, out)``: how many of the asked steps were applied (fewer: the next one was not
     finite, and nothing of it or after it was applied, memory included) and the scalars of the last applied step
