@@ -83,13 +83,14 @@ def update_replayed_slots(
     (`navrl.vracer.fused_step`); None: always written.
     """
     flat = index if row_base is None else index + row_base
-    old_rho = replay[flat, _RHO]
+    old = replay[flat]  # read once, before the write: every use of the old fields comes from this one gather
+    old_rho = old[:, _RHO]
     far_new = (rho > c_max[..., 0]) | (rho < c_max[..., 1])
     far_old = (old_rho > c_max[..., 0]) | (old_rho < c_max[..., 1])
     far_delta = far_new.view(runs, -1).sum(-1) - far_old.view(runs, -1).sum(-1)
     fields = torch.stack([rho, value, target], -1)
     if apply is not None:
-        fields = torch.where(apply, fields, replay[flat])
+        fields = torch.where(apply, fields, old)
         far_delta = far_delta * apply
     # index_put_ rather than index_copy_: inductor keeps it in place (index_copy_ made it copy the whole tensor)
     replay.index_put_((flat,), fields)
