@@ -7,9 +7,11 @@ learner: the payload names its ``algorithm`` and `navrl.policies.build_policy` r
 
 from __future__ import annotations
 
+import csv
 import shutil
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
 
@@ -92,10 +94,6 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
 
     Returns the written paths, relative to `dest`.
     """
-    import csv
-
-    import numpy as np
-
     runs_dir, dest = Path(runs_dir), Path(dest)
     (dest / "policies").mkdir(parents=True, exist_ok=True)
     (dest / "run_summaries").mkdir(parents=True, exist_ok=True)
@@ -128,10 +126,6 @@ def restore_run_outputs(dest: str | Path, runs_dir: str | Path, name: str) -> bo
     ``dest`` (an earlier session's study whose ``runs/`` is gone), so that the study evaluates, draws and exports it
     beside runs trained now; returns False (and writes nothing) if ``dest`` does not hold all of it: its policy,
     its summary and its training episodes.  The restored folder has no checkpoint: it cannot be trained further."""
-    import csv
-
-    import numpy as np
-
     dest, run = Path(dest), Path(runs_dir) / name
     policy, summary = dest / "policies" / f"{name}.pt", dest / "run_summaries" / f"{name}.json"
     episodes, evaluations = dest / "training_episodes.npz", dest / "periodic_evaluations.csv"
@@ -166,8 +160,6 @@ def run_record(run_dir: str | Path) -> dict[str, torch.Tensor]:
     checkpoint or, for a restored run, from its restored outputs."""
     run_dir = Path(run_dir)
     if is_restored(run_dir):
-        import numpy as np
-
         with np.load(run_dir / RESTORED) as data:
             return {key: torch.from_numpy(data[key]) for key in ("returns", "success", "failure")}
     return load_checkpoint(run_dir / "checkpoint.pt", kind="training")["record"]
@@ -178,8 +170,6 @@ def run_evaluations(runs_dir: str | Path, name: str) -> list[tuple[int, float]]:
     restored run, from its restored outputs."""
     runs_dir = Path(runs_dir)
     if is_restored(runs_dir / name):
-        import numpy as np
-
         with np.load(runs_dir / name / RESTORED) as data:
             return [(int(s), float(v)) for s, v in zip(data["eval_steps"], data["eval_values"], strict=True)]
     return tensorboard_scalars(runs_dir / "tensorboard" / name, "eval/success_rate")
