@@ -308,3 +308,18 @@ def test_compiled_stacked_runs_match_compiled_separate_runs(tmp_path):
         assert torch.equal(a["record"]["success"], b["record"]["success"])
         for name, w in a["policy"]["net"].items():
             torch.testing.assert_close(w, b["policy"]["net"][name], rtol=1e-3, atol=1e-4)
+
+
+def test_a_stack_of_one_is_the_run_alone(tmp_path):
+    """`train_many` of one config trains it with the single run's learner (the fused step when compiled): its
+    checkpoint is a single run's and everything in it is what `train(cfg)` wrote, bit for bit (the same loop,
+    learner and kernels)."""
+    cfg = VRACERConfig(sensors="vorticity", seed=4, episodes=60, **TINY)
+    single, stacked, (summary,) = run_both(tmp_path, [cfg])
+    a = load_checkpoint(single / cfg.run_name / "checkpoint.pt", kind="training")
+    b = load_checkpoint(stacked / cfg.run_name / "checkpoint.pt", kind="training")
+    assert "stacked" not in b and "stacked_runs" not in summary and "phase_seconds" in summary
+    for key in ("record", "policy", "learner", "rng", "resumes"):
+        assert_same(a[key], b[key], f"{cfg.run_name}/{key}", 0.0)
+    sa, sb = (json.loads((d / cfg.run_name / "summary.json").read_text()) for d in (single, stacked))
+    assert sa["evaluation"] == sb["evaluation"] and sa["gradient_steps"] == sb["gradient_steps"]

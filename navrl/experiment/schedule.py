@@ -38,7 +38,8 @@ __all__ = ["STEP_COST_MS", "TRANSITIONS_PER_EPISODE", "ProcessPlan", "estimated_
 #: other sensor set is assumed to cost what velocity does
 TRANSITIONS_PER_EPISODE = {"flow_blind": 51.0, "vorticity": 66.0, "velocity": 84.0}
 #: the stacked step's cost model ``a + b K`` in ms on one thread (fitted to `bench_multirun.py` rows on this 2-core
-#: machine: K = 1, 5, 10, one stack per process); only the ratio a / b matters to the plan
+#: machine: K = 1, 5, 10, one stack per process); only the ratio a / b matters to the plan.  A stack of one run
+#: trains alone, with the single run's fused step (`train_many`), so ``a + b`` overestimates it (not re-fitted)
 STEP_COST_MS = (1.1, 0.55)
 
 

@@ -31,8 +31,8 @@ from tensordict import TensorDictBase
 
 from navrl.experiment.config import VRACERConfig
 from navrl.experiment.export import policy_payload
-from navrl.experiment.factories import make_buffer, make_network, observation_dim
-from navrl.experiment.learner import VRACERLearner, learner_state
+from navrl.experiment.factories import make_buffer, make_network, make_vracer_learner, observation_dim
+from navrl.experiment.learner import SingleLearner, VRACERLearner, learner_state
 from navrl.experiment.training import train_runs
 from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
 from navrl.vracer.learner import learner_state_dict, observe_batch, step_diagnostics
@@ -238,9 +238,18 @@ def train_many(configs: list[VRACERConfig], progress: bool | None = None, positi
     `check_stackable`) together: the one training loop (`navrl.experiment.training.train_runs`) with a
     `StackedVRACERGroup`; returns each run's summary, in order, as `train` returns and writes it (plus the
     stacking details).  `position`: the progress bar's line (processes training side by side,
-    `navrl.experiment.schedule`)."""
+    `navrl.experiment.schedule`).
+
+    A stack of one run is that run alone: the same loop with the single run's learner (`make_vracer_learner`),
+    whose step on the CPU is the fused one (`navrl.vracer.fused_step`), collecting in-process as the stack
+    would: a study trained a seed or two at a time (`reproduce.py --seeds`, a process per seed) then takes the
+    single run's step, not a stacked step that stacks nothing.  Its checkpoint is a single run's, which resumes
+    alone or in a stack like any other."""
     configs = list(configs)
     check_stackable(configs)  # before any run directory is locked
+    if len(configs) == 1:
+        return train_runs(configs, lambda cfgs, task: SingleLearner(make_vracer_learner(cfgs[0], task)),
+                          progress=progress, position=position)
     return train_runs(configs, StackedVRACERGroup, progress=progress, position=position)
 
 
