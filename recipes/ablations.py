@@ -101,8 +101,10 @@ def main(argv: list[str] | None = None) -> int:
         diff = "n/a" if r["difference_in_baseline_std"] is None else f"{r['difference_in_baseline_std']:+.1f}"
         fall = ("n/a" if r["peak_to_final_drop_points"] is None else
                 f"{r['peak_to_final_drop_points']:.1f} / {r['baseline_peak_to_final_drop_points']:.1f}")
-        print(f"| {r['name']} | {r['what']} | {r['success_mean_percent']:.1f} ± {r['success_std_percent'] or 0:.1f} % "
-              f"| {r['baseline_mean_percent']:.1f} ± {r['baseline_std_percent'] or 0:.1f} % | {diff} | {fall} |")
+        seeds = "" if r["runs"] == 5 else f" ({r['runs']} seeds so far)"  # a row trained a few seeds a sitting
+        print(f"| {r['name']} | {r['what']} | {r['success_mean_percent']:.1f} ± {r['success_std_percent'] or 0:.1f} %"
+              f"{seeds} | {r['baseline_mean_percent']:.1f} ± {r['baseline_std_percent'] or 0:.1f} % | {diff} "
+              f"| {fall} |")
     print(f"wrote {out}/ablations.csv, summary.json, figures/ablation_curves.png")
     return 0
 
@@ -134,7 +136,8 @@ def wake_table(results: Path) -> int:
             wanted = (key[0], "same" if key[1] == f"{re:g}" else key[1], re)  # trained there: its study/ablation
             r = next((r for r in rows if (r["swimmer"], r["trained_on"], r["re"]) == wanted), None)
             cells.append("" if r is None else f"{r['success_mean_percent']:.1f}" + (
-                f" ± {r['success_std_percent']:.1f}" if r["success_std_percent"] is not None else "") + " %")
+                f" ± {r['success_std_percent']:.1f}" if r["success_std_percent"] is not None else "") + " %" + (
+                f" ({r['runs']} seeds)" if r["trained_on"] == "same" and r["re"] != 400.0 and r["runs"] != 5 else ""))
         m, s = PUBLISHED[key[0]]
         print(f"| {LABELS.get(key[0], key[0])} | {how.get(key[1], key[1])} | " + " | ".join(cells) +
               f" | {m:.1f} ± {s:.1f} % |")
