@@ -2,6 +2,7 @@
 
     python recipes/ablations.py list                                  # the ablations and what each changes
     OMP_NUM_THREADS=1 python recipes/ablations.py run flow_blind_paper   # 5 seeds -> results/ablations/<name>/
+    python recipes/ablations.py run flow_blind_large_area --wake-threads 2 -- --seeds 2 --processes 2 --threads 1
     python recipes/ablations.py table                                 # every finished ablation vs its baseline
     python recipes/ablations.py wakes                                 # success against Re, the four swimmers
 
@@ -41,12 +42,19 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("list", help="the ablations")
     run = sub.add_parser("run", help="train and evaluate one ablation (5 seeds)")
     run.add_argument("name", choices=sorted(ABLATIONS))
-    run.add_argument("reproduce_args", nargs=argparse.REMAINDER, help="after --: more reproduce.py arguments")
+    run.add_argument("--wake-threads", type=int, default=1, metavar="N",
+                     help="threads of the solver that generates a flow ablation's wake (default 1: one core, as "
+                          "beside another job; 2 on an otherwise idle 2-core machine)")
+    run.epilog = "Arguments after -- (or any this command does not know) go to reproduce.py, e.g. -- --resume."
     table = sub.add_parser("table", help="tabulate the finished ablations against their baselines")
     table.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
     wakes = sub.add_parser("wakes", help="the wake's share: success against Re for the four swimmers")
     wakes.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
-    args = p.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    tail = argv[argv.index("--") + 1:] if "--" in argv else []  # after --: reproduce.py's arguments
+    args, unknown = p.parse_known_args(argv[:len(argv) - len(tail) - (1 if "--" in argv else 0)])
+    if unknown and args.command != "run":
+        p.error(f"unrecognized arguments: {' '.join(unknown)}")
 
     if args.command == "list":
         for a in ABLATIONS.values():
@@ -60,9 +68,11 @@ def main(argv: list[str] | None = None) -> int:
             for r in rows:
                 print(f"{a.swimmer} seed {r['seed']}: {100 * r['success_rate']:.2f} %")
             return 0
-        extra = [x for x in args.reproduce_args if x != "--"]
-        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable; 22 min, one core)
-            a.flow_path(WAKES, generate=True)
+        extra = [*unknown, *tail]
+        if args.wake_threads < 1:
+            p.error(f"--wake-threads must be at least 1, got {args.wake_threads}")
+        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable; 40-85 min on one core)
+            a.flow_path(WAKES, generate=True, threads=args.wake_threads)
         cmd = [sys.executable, str(ROOT / "recipes" / "reproduce.py"),
                *a.command(ROOT / "results" / "ablations" / a.name, WAKES), *extra]
         print(" ".join(cmd[1:]), flush=True)

@@ -191,7 +191,8 @@ def test_the_wake_share_gathers_each_swimmer_on_each_wake(tmp_path):
     assert rows[("velocity", "100+200+400", 100.0)]["runs"] == 1
     done = _recipe("wakes", "--results", str(tmp_path))
     assert done.returncode == 0, done.stderr[-2000:]
-    line = "| flow-blind | trained on the wake it swims | 60.0 ± 14.1 % |  | 20.0 ± 14.1 % | 39.4 ± 5.8 % |"
+    # a row trained on its own wake with fewer than five seeds says how many (this one has two)
+    line = "| flow-blind | trained on the wake it swims | 60.0 ± 14.1 % (2 seeds) |  | 20.0 ± 14.1 % | 39.4 ± 5.8 % |"
     assert line in done.stdout
     table = list(csv.DictReader(open(tmp_path / "ablations" / "wake_share.csv")))
     assert len(table) == len(rows)
@@ -202,3 +203,27 @@ def test_the_wake_share_says_when_nothing_is_there_yet(tmp_path):
     _study(tmp_path / "study_published", "flow_blind", [0.10, 0.30])
     done = _recipe("wakes", "--results", str(tmp_path))
     assert done.returncode == 1 and "flow_blind_re100" in done.stdout
+
+
+def test_a_flow_ablation_generates_its_wake_with_the_threads_asked_for(monkeypatch):
+    """`run NAME --wake-threads N` hands N to the wake's solver, then runs the ablation's reproduce.py command with
+    the arguments after `--`; N < 1 is refused before anything runs."""
+    import importlib.util
+
+    from navrl.studies.ablations import Ablation
+
+    spec = importlib.util.spec_from_file_location("ablations_recipe", ROOT / "recipes" / "ablations.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    calls = []
+    monkeypatch.setattr(Ablation, "flow_path", lambda self, data_dir, generate=False, threads=1:
+                        calls.append(("wake", self.name, generate, threads)) or Path("w.h5"))
+    monkeypatch.setattr(recipe.subprocess, "run", lambda cmd: calls.append(("train", cmd))
+                        or subprocess.CompletedProcess(cmd, 0))
+    assert recipe.main(["run", "vorticity_re100", "--wake-threads", "2", "--", "--seeds", "3"]) == 0
+    assert calls[0] == ("wake", "vorticity_re100", True, 2)  # generated first (the command then names its file)
+    assert calls[-1][0] == "train" and calls[-1][1][-2:] == ["--seeds", "3"]
+    calls.clear()
+    with pytest.raises(SystemExit):
+        recipe.main(["run", "vorticity_re100", "--wake-threads", "0"])
+    assert calls == []
