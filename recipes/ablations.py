@@ -51,8 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     wakes = sub.add_parser("wakes", help="the wake's share: success against Re for the four swimmers")
     wakes.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
     argv = sys.argv[1:] if argv is None else list(argv)
-    tail = argv[argv.index("--") + 1:] if "--" in argv else []  # after --: reproduce.py's arguments
-    args, unknown = p.parse_known_args(argv[:len(argv) - len(tail) - (1 if "--" in argv else 0)])
+    cut = argv.index("--") if "--" in argv else len(argv)
+    head, tail = argv[:cut], argv[cut + 1:]  # after --: reproduce.py's arguments
+    args, unknown = p.parse_known_args(head)
     if unknown and args.command != "run":
         p.error(f"unrecognized arguments: {' '.join(unknown)}")
 
