@@ -152,6 +152,37 @@ def test_stop_at_success_ends_the_run_after_the_evaluation_that_reaches_it(tmp_p
     assert 60 <= summary["episodes"] < 90, "stopped at the batch after the second evaluation"
 
 
+def test_the_heading_field_a_run_logs_is_drawn_in_the_runs_own_flow_and_task(tmp_path, monkeypatch):
+    """A double-gyre run never reads the packaged cylinder wake: its TensorBoard heading field is the gyre's."""
+    import navrl.experiment.run as run_module
+    from envs.flow.analytic import DoubleGyre
+    from envs.flow.field import FlowField
+    from envs.navigation import task_preset
+
+    def no_cylinder(*args, **kwargs):
+        raise AssertionError("the run's heading field loaded a stored wake")
+
+    real, drawn = run_module.plot_heading_field, []
+
+    def plot_heading_field(policy, sensors, **kwargs):
+        fig = real(policy, sensors, **kwargs)
+        drawn.append((kwargs, fig.axes[0].images[0].get_extent()))
+        return fig
+
+    monkeypatch.setattr(FlowField, "load", no_cylinder)
+    monkeypatch.setattr(run_module, "plot_heading_field", plot_heading_field)
+    # the gyre's episodes mostly run their 300 steps: fewer episodes and gradient steps than TINY keep this quick
+    cfg = VRACERConfig(sensors="velocity", task="double_gyre", out_dir=str(tmp_path), frames_per_gradient_step=16,
+                       **{**TINY, "episodes": 32, "eval_every": 16, "eval_episodes": 16, "final_eval_episodes": 16})
+    train(cfg)
+    gyre = task_preset("double_gyre")
+    assert drawn  # at least the evaluation at 16 episodes
+    for kwargs, extent in drawn:
+        assert isinstance(kwargs["env_kwargs"]["flow"], DoubleGyre) and kwargs["env_kwargs"]["config"] == gyre
+        assert kwargs["target"] == tuple(gyre.target_center)
+        assert tuple(extent) == pytest.approx(kwargs["env_kwargs"]["flow"].bounds)
+
+
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two cores")
 def test_the_learner_keeps_the_threads_asked_for_beside_a_collector_process(tmp_path, monkeypatch):
     """TorchRL's multi-process collector sets its process to (threads - workers) unless told: the learner of a

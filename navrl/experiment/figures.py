@@ -48,9 +48,10 @@ def heading_field(
     pts = torch.tensor(np.column_stack([xx.ravel(), yy.ravel()]), dtype=torch.float32)
     n = pts.shape[0]
     env = NavigationEnv(n, sensors=sensors, flow=env0.flow, config=env0.config, compile_flow=False)
-    td = env.reset(TensorDict({"start": pts, "target": torch.tensor(target).expand(n, 2).clone(),
-                               "start_time": torch.full((n, 1), float(t))}, [n]))
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    # eager: a flow handed in may be a compiled one (a run's evaluation env), and this grid's size is not its batch
+    with torch.compiler.set_stance("force_eager"), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset(TensorDict({"start": pts, "target": torch.tensor(target).expand(n, 2).clone(),
+                                   "start_time": torch.full((n, 1), float(t))}, [n]))
         theta = policy(td)["action"].reshape(ny, nx).cpu().numpy().astype(float)
     theta[np.hypot(xx, yy) < env.config.cylinder_radius] = np.nan
     return xx, yy, theta
@@ -60,8 +61,9 @@ def plot_heading_field(policy, sensors: str, title: str | None = None, target=(5
                        env_kwargs: dict | None = None):
     """Arrows of the mean heading over the vorticity field at time t, for a fixed target (the letter's Fig. 5)."""
     plt = pyplot()
-    xx, yy, theta = heading_field(policy, sensors, target, t, env_kwargs=env_kwargs)
-    env = NavigationEnv(1, sensors=sensors, **(env_kwargs or {}))
+    env = NavigationEnv(1, sensors=sensors, **(env_kwargs or {}))  # its flow loaded once, for the field and the map
+    xx, yy, theta = heading_field(policy, sensors, target, t,
+                                  env_kwargs={**(env_kwargs or {}), "flow": env.flow, "config": env.config})
     fig = None
     if ax is None:
         fig, ax = plt.subplots(figsize=(7.5, 5.8))

@@ -222,7 +222,10 @@ class Run:
         for k, v in res.failure_breakdown().items():
             self.logger.log_scalar(f"eval/outcome_{k}", v, step=step)
         self.logger.log_figure("eval/trajectories", plot_evaluation(res, self.eval_env.flow, self.task), step=step)
-        self.logger.log_figure("eval/heading_field", plot_heading_field(policy, cfg.sensors), step=step)
+        # the run's own flow and task (not the packaged wake's): an ablation's wake, a larger area, the gyre
+        heading = plot_heading_field(policy, cfg.sensors, target=tuple(self.task.target_center),
+                                     env_kwargs={"flow": self.eval_env.flow, "config": self.task})
+        self.logger.log_figure("eval/heading_field", heading, step=step)
         return res.summary()
 
     # -- save and finish ------------------------------------------------------------------------------------
