@@ -15,10 +15,7 @@ import sys
 from navrl.experiment.config import VRACERConfig
 from navrl.experiment.single_run import main
 
-# every 1,000 episodes, not the default 2,000: this swimmer learns within half its budget (92.8 % at 8,000 episodes,
-# 99.0 % at 10,000 in results/training/velocity_seed0_idle_evaluations.json), so its curve's rise gets points and
-# --stop-at-success stops within 1,000 episodes of the level; evaluations do not change what it learns
-CONFIG = VRACERConfig(sensors="velocity", eval_every=1000)
+CONFIG = VRACERConfig(sensors="velocity")
 
 if __name__ == "__main__":
     sys.exit(main(CONFIG, description=__doc__))
