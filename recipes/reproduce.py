@@ -27,7 +27,9 @@ logs; large, git-ignored).
 `--resume` continues the runs in `<out>/runs/` and also takes, as finished, every run that has no folder there but
 whose committed outputs `<out>` holds (an earlier sitting's policy, run summary and training episodes: its
 `runs/` is gone): so a study longer than a sitting is trained a few seeds at a time, its outputs committed after
-each, e.g. `--seeds 2`, then `--seeds 4 --resume`, then `--seeds 5 --resume`.
+each, e.g. `--seeds 2`, then `--seeds 4 --resume`, then `--seeds 5 --resume`.  Only the runs left to train are
+dealt to the `--processes` (finished ones, in `runs/` or restored, take none), so `--seeds 4 --processes 2
+--resume` after two finished seeds trains the other two a process each.
 
 The script is the study's story; what each step is built from lives in `navrl.studies.study` (runs, training,
 evaluation, tables), `navrl.studies.figures` (the figures) and `navrl.studies.wake_analysis` (the wake's

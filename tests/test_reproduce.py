@@ -127,6 +127,31 @@ def test_a_study_resumes_from_its_committed_outputs_a_few_seeds_at_a_time(tmp_pa
     assert second["swimmers"]["velocity"]["runs"] == 2
 
 
+def test_a_resumed_study_deals_only_its_unfinished_runs_to_processes(tmp_path):
+    """Three seeds finished, two to train, two processes: one unfinished run per process (the finished ones
+    are not training work; dealt with the others, they took a process and stacked the two left in the other)."""
+    from navrl.experiment.config import VRACERConfig
+    from navrl.experiment.export import RESTORED
+    from navrl.experiment.schedule import plan_processes
+
+    configs = {"vorticity": [VRACERConfig(sensors="vorticity", seed=k, episodes=1000) for k in range(6)]}
+    runs = tmp_path / "runs"
+    for k, summary in [(0, {"episodes": 1000}), (1, {"episodes": 1003}), (2, {"episodes": 1000}),
+                       (3, {"episodes": 500})]:  # seed 3 finished a smaller budget: not finished for this one
+        (runs / f"vorticity_seed{k}").mkdir(parents=True)
+        (runs / f"vorticity_seed{k}" / "summary.json").write_text(json.dumps(summary))
+    (runs / "vorticity_seed4").mkdir()  # a checkpoint only: still training
+    (runs / "vorticity_seed5").mkdir()
+    (runs / "vorticity_seed5" / RESTORED).write_text("")  # restored from committed outputs
+    (runs / "vorticity_seed2" / "summary.json").write_text("{broken")  # unreadable: trained again
+    left = study.runs_to_train(configs, runs)["vorticity"]
+    assert [c.seed for c in left] == [2, 3, 4]
+    assert study.is_finished(runs / "vorticity_seed0", configs["vorticity"][0])
+    assert not study.is_finished(runs / "vorticity_seed9", configs["vorticity"][0])
+    plans = plan_processes([c for c in left if c.seed != 2], 2)
+    assert sorted(len(p.stacks[0]) for p in plans) == [1, 1]
+
+
 def test_convection_speed_of_a_travelling_street():
     """A synthetic street travelling at 0.85 U∞ (wavelength 0.85 T) is measured at 0.85 by both methods."""
     period, speed = 4.47, 0.85

@@ -33,7 +33,8 @@ from navrl.experiment.schedule import plan_processes, train_in_processes
 from .published_results import LABELS, SWIMMERS, letter_for, published_for
 
 __all__ = ["evaluate_naive", "evaluate_policy_file", "evaluate_runs", "evaluation_curves", "finite", "make_study_dirs",
-           "mean_std", "parse_overrides", "print_table", "representative_runs", "runs_to_train", "save_figure",
+           "is_finished", "mean_std", "parse_overrides", "print_table", "representative_runs", "runs_to_train",
+           "save_figure",
            "study_configs", "success_table", "summarize", "train_study", "versus_published", "write_tables"]
 
 #: per swimmer, its runs' evaluations: (config, result) for each seed
@@ -100,9 +101,21 @@ def make_study_dirs(out: Path, configs: dict[str, list[VRACERConfig]], resume: b
     return runs_dir
 
 
+def is_finished(run_dir: Path, cfg: VRACERConfig) -> bool:
+    """Whether the run in `run_dir` has trained `cfg.episodes` and written its outputs (its ``summary.json``
+    says so; a larger budget than the summary's is not finished)."""
+    try:
+        return json.loads((run_dir / "summary.json").read_text())["episodes"] >= cfg.episodes
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
 def runs_to_train(configs: dict[str, list[VRACERConfig]], runs_dir: Path) -> dict[str, list[VRACERConfig]]:
-    """The configs less the runs restored from committed outputs (finished, and without a checkpoint to train)."""
-    return {s: [c for c in cfgs if not is_restored(runs_dir / c.run_name)] for s, cfgs in configs.items()}
+    """The configs less the runs that need no training: restored from committed outputs, or finished in
+    `runs_dir` (a resumed study).  Only these are dealt to processes, so finished runs take no process's share:
+    dealt with the others, they had made a process of them and stacked the unfinished runs in another."""
+    return {s: [c for c in cfgs if not is_restored(runs_dir / c.run_name)
+                and not is_finished(runs_dir / c.run_name, c)] for s, cfgs in configs.items()}
 
 
 def train_study(configs: dict[str, list[VRACERConfig]], backend: str, ray_address: str | None,
