@@ -100,22 +100,25 @@ def main(argv: list[str] | None = None) -> int:
     (out / "summary.json").write_text(json.dumps(rows, indent=2))
     keys = ["name", "swimmer", "task", "what", "runs", "success_mean_percent", "success_std_percent",
             "baseline_mean_percent", "baseline_std_percent", "difference_in_baseline_std",
+            "published_mean_percent", "difference_in_published_std", "gap_share",
             "peak_to_final_drop_points", "baseline_peak_to_final_drop_points"]
     with open(out / "ablations.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-    print("| ablation | what changed | ours (5 seeds) | baseline | difference (baseline std) | fall from peak "
-          "(points, ours / baseline) |")
-    print("|---|---|---|---|---|---|")
+    print("| ablation | what changed | ours (5 seeds) | baseline | difference (baseline std) | against published "
+          "(published std) | share of the gap closed | fall from peak (points, ours / baseline) |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         diff = "n/a" if r["difference_in_baseline_std"] is None else f"{r['difference_in_baseline_std']:+.1f}"
+        pub = "n/a" if r["difference_in_published_std"] is None else f"{r['difference_in_published_std']:+.1f}"
+        gap = "n/a" if r["gap_share"] is None else f"{100 * r['gap_share']:+.0f} %"
         fall = ("n/a" if r["peak_to_final_drop_points"] is None else
                 f"{r['peak_to_final_drop_points']:.1f} / {r['baseline_peak_to_final_drop_points']:.1f}")
         seeds = "" if r["runs"] == 5 else f" ({r['runs']} seeds so far)"  # a row trained a few seeds a sitting
         print(f"| {r['name']} | {r['what']} | {r['success_mean_percent']:.1f} ± {r['success_std_percent'] or 0:.1f} %"
               f"{seeds} | {r['baseline_mean_percent']:.1f} ± {r['baseline_std_percent'] or 0:.1f} % | {diff} "
-              f"| {fall} |")
+              f"| {pub} | {gap} | {fall} |")
     print(f"wrote {out}/ablations.csv, summary.json, figures/ablation_curves.png")
     return 0
 

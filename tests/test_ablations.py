@@ -40,14 +40,29 @@ def test_the_table_compares_with_the_baseline_in_its_std(tmp_path):
     assert row["baseline_mean_percent"] == pytest.approx(20.0) and row["baseline_std_percent"] == pytest.approx(10.0)
     assert row["success_mean_percent"] == pytest.approx(40.0)
     assert row["difference_in_baseline_std"] == pytest.approx(2.0)
+    # against the published flow-blind 39.4 ± 5.8 %: 40 % is +0.1 published std and closes 103 % of the 19.4-point gap
+    assert row["published_mean_percent"] == pytest.approx(39.4)
+    assert row["difference_in_published_std"] == pytest.approx(0.6 / 5.8)
+    assert row["gap_share"] == pytest.approx(20.0 / 19.4)
     done = _recipe("table", "--results", str(tmp_path))
     assert done.returncode == 0, done.stderr[-2000:]
-    assert "| flow_blind_paper |" in done.stdout and "+2.0 |" in done.stdout
+    assert "| flow_blind_paper |" in done.stdout and "| +2.0 | +0.1 | +103 % |" in done.stdout
     out = tmp_path / "ablations"
     rows = list(csv.DictReader(open(out / "ablations.csv")))
     assert [r["name"] for r in rows] == ["flow_blind_paper"]  # only the finished ablation
+    assert float(rows[0]["gap_share"]) == pytest.approx(20.0 / 19.4)
     assert json.loads((out / "summary.json").read_text())[0]["runs"] == 3
     assert (out / "figures" / "ablation_curves.png").stat().st_size > 10_000
+
+
+def test_a_baseline_within_two_published_std_has_no_gap_to_share(tmp_path):
+    for folder, successes in ((tmp_path / "study_published", [0.992, 0.999]), (tmp_path / "ablation", [0.95, 0.94])):
+        folder.mkdir()
+        (folder / "runs.csv").write_text("swimmer,seed,success_rate\n" +
+                                         "".join(f"velocity,{i},{s}\n" for i, s in enumerate(successes)))
+    row = compare(ABLATIONS["velocity_gamma1"], tmp_path / "ablation", tmp_path / "study_published")
+    assert row["gap_share"] is None  # 99.55 ± 0.49 % against the published 99.9 ± 0.1 %: inside our own spread
+    assert row["difference_in_published_std"] == pytest.approx((94.5 - 99.9) / 0.1)
 
 
 def test_each_ablation_is_a_reproduce_command():

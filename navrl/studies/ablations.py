@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from .published_results import published_for
 from .study import mean_std
 
 __all__ = ["ABLATIONS", "Ablation", "WAKE_SHARE_RE", "compare", "evaluate_ablation", "evaluation_curves", "peak_drop",
@@ -177,18 +178,29 @@ def evaluation_curves(folder: Path, swimmer: str) -> dict[str, list[tuple[int, f
 
 def compare(ablation: Ablation, folder: Path, baseline: Path) -> dict:
     """The ablation's table row: 5-seed mean ± std of the final success (percent) beside the baseline's, and the
-    difference in units of the baseline's std (None when the baseline has one run)."""
+    difference in units of the baseline's std (None when the baseline has one run).
+
+    Against the published version's mean ± std for the swimmer (p ± σ_p; none for a swimmer it does not report):
+    ``difference_in_published_std`` = (m − p) / σ_p, and ``gap_share`` = (m − b) / (p − b), the share of the
+    baseline's gap to the published mean that the change closes (1: all of it; negative: it widens the gap; None
+    where the gap is within two published std or within the baseline's own seed spread, so there is none to
+    share: the velocity swimmer's 99.7 ± 0.3 against 99.9 ± 0.1 %).  These are what issue 29's decision is
+    stated in."""
     ours = [100 * float(r["success_rate"]) for r in read_runs(folder, ablation.swimmer)]
     base = [100 * float(r["success_rate"]) for r in read_runs(baseline, ablation.swimmer)]
     if not ours or not base:
         raise ValueError(f"no {ablation.swimmer} runs in {folder if not ours else baseline}/runs.csv")
     (m, s), (bm, bs) = mean_std(ours), mean_std(base)
     diff = (m - bm) / bs if bs else None
+    pm, ps = published_for(ablation.task).get(ablation.swimmer, (None, None))
+    vs_published = (m - pm) / ps if pm is not None and ps else None
+    gap_share = (m - bm) / (pm - bm) if pm is not None and math.fabs(pm - bm) > max(2 * ps, bs or 0.0) else None
     drop, base_drop = peak_drop(evaluation_curves(folder, ablation.swimmer)), peak_drop(
         evaluation_curves(baseline, ablation.swimmer))
     return {"name": ablation.name, "swimmer": ablation.swimmer, "task": ablation.task, "what": ablation.what,
             "runs": len(ours), "success_mean_percent": m, "success_std_percent": s, "baseline_mean_percent": bm,
             "baseline_std_percent": bs, "difference_in_baseline_std": diff,
+            "published_mean_percent": pm, "difference_in_published_std": vs_published, "gap_share": gap_share,
             "per_seed_percent": ours, "baseline_per_seed_percent": base,
             "beyond_two_std": diff is not None and math.fabs(diff) > 2,
             "peak_to_final_drop_points": drop, "baseline_peak_to_final_drop_points": base_drop}
