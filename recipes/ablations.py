@@ -5,6 +5,7 @@
     python recipes/ablations.py run flow_blind_large_area --wake-threads 2 -- --seeds 2 --processes 2 --threads 1
     python recipes/ablations.py table                                 # every finished ablation vs its baseline
     python recipes/ablations.py wakes                                 # success against Re, the four swimmers
+    python recipes/ablations.py status [NAME ...]                     # where unfinished ones stand (wake, seeds)
 
 `run` is `recipes/reproduce.py` on the ablation's swimmer with its change (extra arguments after `--` go to
 reproduce.py, e.g. `-- --resume` or `-- --processes 1`); the baseline of an ablation on task T is
@@ -14,7 +15,9 @@ first generates its wake with our solver into `runs/wakes/` (resumable), then tr
 `wakes` gathers the wake's share (`navrl.studies.ablations.wake_share`: the Re = 100 and 200 ablations, the study,
 the Reynolds family's velocity results and `results/reynolds/middle_rows/`, the study's flow-blind and vorticity
 policies unchanged on the other wakes) into `results/ablations/wake_share.csv`, `.json` and
-`figures/wake_share.png`, and prints it as Markdown.
+`figures/wake_share.png`, and prints it as Markdown.  `status` says where training ablations stand from their
+files alone (the wake's solver checkpoint, each seed's training checkpoint), for one trained over several
+sittings: by default every one that has begun and not landed.
 """
 
 from __future__ import annotations
@@ -26,7 +29,15 @@ import subprocess
 import sys
 from pathlib import Path
 
-from navrl.studies.ablations import ABLATIONS, WAKE_SHARE_RE, compare, evaluate_ablation, evaluation_curves, wake_share
+from navrl.studies.ablations import (
+    ABLATIONS,
+    WAKE_SHARE_RE,
+    ablation_status,
+    compare,
+    evaluate_ablation,
+    evaluation_curves,
+    wake_share,
+)
 from navrl.studies.figures import fig_ablation_curves, fig_wake_share
 from navrl.studies.published_results import LABELS, PUBLISHED
 
@@ -50,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     table.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
     wakes = sub.add_parser("wakes", help="the wake's share: success against Re for the four swimmers")
     wakes.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
+    status = sub.add_parser("status", help="where training ablations stand: wake, seeds, landed")
+    status.add_argument("names", nargs="*", metavar="NAME", help="ablations (default: every one begun, not landed)")
+    status.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
+    status.add_argument("--wakes", type=Path, default=WAKES, help="where flow ablations' wakes are generated")
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)
     head, tail = argv[:cut], argv[cut + 1:]  # after --: reproduce.py's arguments
@@ -61,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
         for a in ABLATIONS.values():
             print(f"{a.name:24s} {a.swimmer:11s} {a.task:10s} {a.what}")
         return 0
+    if args.command == "status":
+        return print_status(args.names, args.results, args.wakes)
     if args.command == "run":
         a = ABLATIONS[args.name]
         if not a.trains:  # evaluation only: the baseline study's policies on the changed task
@@ -120,6 +137,28 @@ def main(argv: list[str] | None = None) -> int:
               f"{seeds} | {r['baseline_mean_percent']:.1f} ± {r['baseline_std_percent'] or 0:.1f} % | {diff} "
               f"| {pub} | {gap} | {fall} |")
     print(f"wrote {out}/ablations.csv, summary.json, figures/ablation_curves.png")
+    return 0
+
+
+def print_status(names: list[str], results: Path, wakes: Path) -> int:
+    """Print `ablation_status` for the named ablations, or for every training ablation begun and not landed."""
+    unknown = [n for n in names if n not in ABLATIONS]
+    if unknown:
+        print(f"unknown ablation(s): {', '.join(unknown)} (see: python recipes/ablations.py list)", file=sys.stderr)
+        return 2
+    chosen = [ABLATIONS[n] for n in names] or [a for a in ABLATIONS.values() if a.trains]
+    shown = 0
+    for a in chosen:
+        st = ablation_status(a, results, wakes)
+        begun = st["wake"] not in (None, "not started") or any(v != "not started" for v in st["runs"].values())
+        if not names and (st["landed"] or not begun):
+            continue
+        runs = ", ".join(f"seed {k}: {v}" for k, v in st["runs"].items())
+        print(f"{a.name}: {'landed' if st['landed'] else 'not landed'}"
+              + (f"; wake {st['wake']}" if st["wake"] is not None else "") + f"; {runs}")
+        shown += 1
+    if not shown:
+        print("no training ablation under way (every one begun has landed)")
     return 0
 
 

@@ -242,3 +242,33 @@ def test_a_flow_ablation_generates_its_wake_with_the_threads_asked_for(monkeypat
     with pytest.raises(SystemExit):
         recipe.main(["run", "vorticity_re100", "--wake-threads", "0"])
     assert calls == []
+
+
+def test_status_says_where_an_ablation_trained_over_sittings_stands(tmp_path):
+    import torch
+
+    from navrl.experiment.checkpoint import save_checkpoint
+
+    a = ABLATIONS["flow_blind_large_area"]
+    runs = tmp_path / "results" / "ablations" / a.name / "runs"
+    for seed in (0, 1):
+        (runs / f"flow_blind_seed{seed}").mkdir(parents=True)
+        (runs / f"flow_blind_seed{seed}" / "config.json").write_text(json.dumps({"episodes": 100}))
+    (runs / "flow_blind_seed0" / "summary.json").write_text(json.dumps({"episodes": 100}))
+    save_checkpoint(runs / "flow_blind_seed1" / "checkpoint.pt", {"record": {"returns": torch.zeros(40)}},
+                    kind="training")
+    wake = a.flow_path(tmp_path / "wakes")
+    wake.parent.mkdir(parents=True)
+    torch.save({"format": "navrl-cfd-checkpoint", "phase": "spinup",
+                "forces": torch.tensor([[0.5, 0.0, 0.0], [12.5, 0.0, 0.0]], dtype=torch.float64)},
+               wake.with_suffix(".ckpt"))
+    args = ("status", "--results", str(tmp_path / "results"), "--wakes", str(tmp_path / "wakes"))
+    done = _recipe(*args)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert ("flow_blind_large_area: not landed; wake spinup at t = 12.5 D/U∞; seed 0: finished, "
+            "seed 1: 40 episodes of 100, seed 2: not started") in done.stdout
+    assert "vorticity_re100" not in done.stdout  # not begun: left out unless named
+    wake.write_bytes(b"")  # the wake file written: the checkpoint no longer matters
+    assert "wake ready" in _recipe(*args).stdout
+    assert "seed 0: not started" in _recipe(*args, "vorticity_re100").stdout
+    assert _recipe(*args, "no_such_ablation").returncode == 2

@@ -10,6 +10,7 @@ baseline's std.  Every ablation evaluates on the common evaluation episodes (not
 from __future__ import annotations
 
 import csv
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,8 +18,8 @@ from pathlib import Path
 from .published_results import published_for
 from .study import mean_std
 
-__all__ = ["ABLATIONS", "Ablation", "WAKE_SHARE_RE", "compare", "evaluate_ablation", "evaluation_curves", "peak_drop",
-           "read_runs", "wake_share"]
+__all__ = ["ABLATIONS", "Ablation", "WAKE_SHARE_RE", "ablation_status", "compare", "evaluate_ablation",
+           "evaluation_curves", "peak_drop", "read_runs", "wake_share"]
 
 
 @dataclass(frozen=True)
@@ -118,13 +119,52 @@ ABLATIONS = {a.name: a for a in (
 )}
 
 
+def ablation_status(ablation: Ablation, results: Path, data_dir: Path) -> dict:
+    """Where a training ablation stands, from its files alone: for one that is trained over several sittings.
+
+    ``wake`` (flow ablations; else None): ``"ready"`` when its file is there, ``"<phase> at t = … D/U∞"`` from the
+    solver's checkpoint (``<wake>.ckpt``: the phase it resumes in and the last simulated time), or ``"not
+    started"``.  ``runs``: per seed ``"finished"`` (its ``summary.json`` has the budget's episodes), ``"<n>
+    episodes"`` (its last training checkpoint) or ``"not started"``, under ``<results>/ablations/<name>/runs/``.
+    ``landed``: its ``runs.csv`` (the evaluated row) is there."""
+    import torch
+
+    from navrl.experiment.checkpoint import load_checkpoint
+
+    folder = Path(results) / "ablations" / ablation.name
+    wake = None
+    if ablation.wake is not None:
+        path = ablation.flow_path(Path(data_dir))
+        ckpt = path.with_suffix(".ckpt")
+        if path.exists():
+            wake = "ready"
+        elif ckpt.exists():
+            state = torch.load(ckpt, map_location="cpu", weights_only=True, mmap=True)
+            t = float(state["forces"][-1, 0]) if len(state["forces"]) else 0.0
+            wake = f"{state['phase']} at t = {t:.1f} D/U∞"
+        else:
+            wake = "not started"
+    runs = {}
+    for seed in range(ablation.seeds):
+        run_dir = folder / "runs" / f"{ablation.swimmer}_seed{seed}"
+        budget = int(json.loads((run_dir / "config.json").read_text()).get("episodes", 0)) if (
+            run_dir / "config.json").exists() else None
+        summary = run_dir / "summary.json"
+        if summary.exists() and budget is not None and json.loads(summary.read_text()).get("episodes", 0) >= budget:
+            runs[seed] = "finished"
+        elif (run_dir / "checkpoint.pt").exists():
+            n = len(load_checkpoint(run_dir / "checkpoint.pt", kind="training")["record"]["returns"])
+            runs[seed] = f"{n:,} episodes" + (f" of {budget:,}" if budget else "")
+        else:
+            runs[seed] = "not started"
+    return {"name": ablation.name, "wake": wake, "runs": runs, "landed": (folder / "runs.csv").exists()}
+
+
 def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: int = 2500,
                       data_dir: Path | None = None) -> list[dict]:
     """An evaluation-only ablation: each of the baseline study's policies of the swimmer on the changed task (and
     flow: its wake under `data_dir`, generated if missing), on the study's own evaluation episodes (the common
     seed, `episodes` per run); writes ``<out>/runs.csv`` (the study's columns) and ``summary.json``."""
-    import json
-
     from envs.navigation import task_preset, task_record
 
     from .study import evaluate_policy_file
@@ -241,8 +281,6 @@ def wake_share(results: Path) -> list[dict]:
     ``results/reynolds/family/`` (velocity) and ``results/reynolds/middle_rows/`` (the flow-blind and vorticity
     policies of the study and of the ablations on the other wakes, when evaluated). Rows whose source is not there
     yet are left out."""
-    import json
-
     results = Path(results)
     study = results / "study_published"
     groups: dict[tuple[str, str, float], list[float]] = {}
