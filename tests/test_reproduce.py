@@ -146,8 +146,8 @@ def test_a_resumed_study_deals_only_its_unfinished_runs_to_processes(tmp_path):
     (runs / "vorticity_seed2" / "summary.json").write_text("{broken")  # unreadable: trained again
     left = study.runs_to_train(configs, runs)["vorticity"]
     assert [c.seed for c in left] == [2, 3, 4]
-    assert study.is_finished(runs / "vorticity_seed0", configs["vorticity"][0])
-    assert not study.is_finished(runs / "vorticity_seed9", configs["vorticity"][0])
+    assert study.is_finished(runs / "vorticity_seed0", 1000)
+    assert not study.is_finished(runs / "vorticity_seed9", 1000)
     plans = plan_processes([c for c in left if c.seed != 2], 2)
     assert sorted(len(p.stacks[0]) for p in plans) == [1, 1]
 

@@ -129,7 +129,9 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path) -> dict:
     ``landed``: its ``runs.csv`` (the evaluated row) is there."""
     import torch
 
-    from navrl.experiment.checkpoint import load_checkpoint
+    from navrl.experiment.export import run_record
+
+    from .study import is_finished
 
     folder = Path(results) / "ablations" / ablation.name
     wake = None
@@ -149,11 +151,10 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path) -> dict:
         run_dir = folder / "runs" / f"{ablation.swimmer}_seed{seed}"
         budget = int(json.loads((run_dir / "config.json").read_text()).get("episodes", 0)) if (
             run_dir / "config.json").exists() else None
-        summary = run_dir / "summary.json"
-        if summary.exists() and budget is not None and json.loads(summary.read_text()).get("episodes", 0) >= budget:
+        if budget is not None and is_finished(run_dir, budget):
             runs[seed] = "finished"
         elif (run_dir / "checkpoint.pt").exists():
-            n = len(load_checkpoint(run_dir / "checkpoint.pt", kind="training")["record"]["returns"])
+            n = len(run_record(run_dir)["returns"])
             runs[seed] = f"{n:,} episodes" + (f" of {budget:,}" if budget else "")
         else:
             runs[seed] = "not started"

@@ -101,11 +101,11 @@ def make_study_dirs(out: Path, configs: dict[str, list[VRACERConfig]], resume: b
     return runs_dir
 
 
-def is_finished(run_dir: Path, cfg: VRACERConfig) -> bool:
-    """Whether the run in `run_dir` has trained `cfg.episodes` and written its outputs (its ``summary.json``
-    says so; a larger budget than the summary's is not finished)."""
+def is_finished(run_dir: Path, episodes: int) -> bool:
+    """Whether the run in `run_dir` has trained its budget of `episodes` and written its outputs (its
+    ``summary.json`` says so; a larger budget than the summary's is not finished)."""
     try:
-        return json.loads((run_dir / "summary.json").read_text())["episodes"] >= cfg.episodes
+        return json.loads((Path(run_dir) / "summary.json").read_text())["episodes"] >= episodes
     except (OSError, ValueError, KeyError, TypeError):
         return False
 
@@ -115,7 +115,7 @@ def runs_to_train(configs: dict[str, list[VRACERConfig]], runs_dir: Path) -> dic
     `runs_dir` (a resumed study).  Only these are dealt to processes, so finished runs take no process's share:
     dealt with the others, they had made a process of them and stacked the unfinished runs in another."""
     return {s: [c for c in cfgs if not is_restored(runs_dir / c.run_name)
-                and not is_finished(runs_dir / c.run_name, c)] for s, cfgs in configs.items()}
+                and not is_finished(runs_dir / c.run_name, c.episodes)] for s, cfgs in configs.items()}
 
 
 def train_study(configs: dict[str, list[VRACERConfig]], backend: str, ray_address: str | None,
