@@ -129,6 +129,25 @@ def test_a_fused_run_resumes_eager_and_back(one_thread):
     _assert_same(eager, again)
 
 
+@pytest.mark.numerics
+def test_a_fused_trainer_that_has_stepped_loads_a_checkpoint(one_thread):
+    """The fused step keeps its views of the parameters and of Adam's state between calls; a checkpoint loaded
+    after some steps replaces Adam's tensors, and the next steps start from the loaded ones, as eager steps do."""
+    source = _trainer(False)
+    for _ in range(6):
+        source.step()
+    checkpoint = source.state_dict()
+    fused = _trainer(True, compile_graph=False)
+    for _ in range(3):  # its views exist now
+        fused.step()
+    fused.load_state_dict(_through_a_file(checkpoint))
+    eager = _trainer(False)
+    eager.load_state_dict(_through_a_file(checkpoint))
+    for _ in range(5):
+        eager.step(), fused.step()
+    _assert_same(eager, fused)
+
+
 @pytest.mark.parametrize("on_nonfinite", ["stop", "skip"])
 def test_a_non_finite_fused_step_applies_nothing(one_thread, on_nonfinite):
     trainer = _trainer(True, compile_graph=False, on_nonfinite=on_nonfinite)

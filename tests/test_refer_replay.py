@@ -223,6 +223,21 @@ def test_sample_distinct_is_uniform_over_subsets():
         sample_distinct(5, 6, g)
 
 
+def test_draws_mapped_at_once_are_the_samplers_minibatches():
+    """What the fused step does (`DistinctUniformSampler.draw` k times, then one `live_slots` over all k) gives the
+    minibatches that k calls of `sample` give from the same generator state, on a wrapped ring."""
+    buffer = ReFERReplayBuffer(8, batch_size=3, max_episode_steps=5, block_size=4, seed=11)
+    for i in range(4):
+        buffer.extend(_episode(4, i, i))
+    storage, sampler = buffer.storage, buffer.sampler
+    assert not torch.equal(storage.live_slots(), torch.arange(len(storage)))  # slots are not the offsets here
+    state = sampler.generator.get_state()
+    one_by_one = torch.stack([sampler.sample(storage, 3)[0] for _ in range(5)])
+    sampler.generator.set_state(state)
+    at_once = storage.live_slots(torch.stack([sampler.draw(storage, 3) for _ in range(5)]))
+    assert torch.equal(at_once, one_by_one)
+
+
 def test_sample_keys_update_and_far_fraction():
     buffer = ReFERReplayBuffer(1000, batch_size=16, max_episode_steps=50, clip=1.0, anneal=0.0, seed=3)
     assert isinstance(buffer, ReplayBuffer)

@@ -197,11 +197,21 @@ class FusedVRACERStep:
         self.loss, self.buffer, self.optimizer = loss, buffer, optimizer
         self.steps_per_graph = int(steps_per_graph)
         self._named = [(names[id(p)], p) for p in group["params"]]
+        # the graph's views of the network, made once (a step reads and writes the same tensors every call):
+        # detached aliases of the parameters (Adam's update lands in them) and the buffers, by module and name
+        self._params = {name: p.detach() for name, p in self._named}
+        self._buffer_owners = [(name, *_owner(self.net, name)) for name, _ in self.net.named_buffers()]
+        self._adam: tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]] | None = None
         self._graph = _own_compiled_graph(cpp_wrapper) if compile else fused_steps_graph
         self._constants: tuple | None = None
 
     def _state(self) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
-        """Adam's state tensors (created as torch's Adam creates them on its first step)."""
+        """Adam's state tensors (created as torch's Adam creates them on its first step); the same dicts while
+        the optimizer holds the same tensors (``load_state_dict`` replaces them)."""
+        if self._adam is not None:
+            name, p = self._named[0]
+            if self.optimizer.state[p].get("exp_avg") is self._adam[0][name]:
+                return self._adam
         m, v, t = {}, {}, {}
         for name, p in self._named:
             state = self.optimizer.state[p]
@@ -210,7 +220,12 @@ class FusedVRACERStep:
                 state["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
                 state["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
             m[name], v[name], t[name] = state["exp_avg"], state["exp_avg_sq"], state["step"]
+        self._adam = m, v, t
         return m, v, t
+
+    def _buffers(self) -> dict[str, Tensor]:
+        """The network's buffers by name (read from their modules: a buffer reassigned there is seen)."""
+        return {name: getattr(module, attr) for name, module, attr in self._buffer_owners}
 
     def _fixed(self, storage, group: dict, settings: tuple) -> tuple:
         """What the graph was compiled for besides tensors; its guards do not check it (see `_own_compiled_graph`),
@@ -244,7 +259,8 @@ class FusedVRACERStep:
         buffer = self.buffer
         buffer.start_training()
         storage = buffer.storage
-        slots = torch.stack([buffer.sampler.sample(storage, buffer.batch_size)[0] for _ in range(k)])  # the draws
+        # the sampler's k draws (as k calls of its `sample` would make them), mapped to ring slots in one call
+        slots = storage.live_slots(torch.stack([buffer.sampler.draw(storage, buffer.batch_size) for _ in range(k)]))
         group = self.optimizer.param_groups[0]
         memory, settings = storage.replay_update_inputs()
         identity, columns, obs_shape, kl_direction, betas, eps, refresh = self._fixed(storage, group, settings)[:7]
@@ -252,10 +268,9 @@ class FusedVRACERStep:
         state = torch.tensor([schedule.step, schedule.beta, storage.far_count, len(storage)], dtype=torch.float64)
         hyper = torch.tensor([base_lr, lr_anneal, schedule.clip, schedule.anneal, schedule.tolerance, schedule.eta],
                              dtype=torch.float64)
-        params = {name: p.detach() for name, p in self._named}  # aliases: the update lands in the parameters
         m, v, t = self._state()
         applied, after, scalars = self._graph(
-            self.net, params, dict(self.net.named_buffers()), m, v, t, slots, state, hyper, memory,
+            self.net, self._params, self._buffers(), m, v, t, slots, state, hyper, memory,
             storage.final_value_inputs() if refresh else None, storage.recurrence.follow, identity, settings,
             columns, obs_shape, kl_direction, betas, eps)
         applied = int(applied)
@@ -277,6 +292,12 @@ class FusedVRACERStep:
         elif applied and schedule.step % buffer.far_recount_interval == 0:
             storage.recount_far()
         return applied, out
+
+
+def _owner(net: torch.nn.Module, name: str) -> tuple[torch.nn.Module, str]:
+    """The submodule of `net` that holds buffer ``name`` (dotted), and the buffer's name there."""
+    path, _, attr = name.rpartition(".")
+    return (net.get_submodule(path) if path else net), attr
 
 
 def _own_compiled_graph(cpp_wrapper: bool = True):

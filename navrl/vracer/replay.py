@@ -87,8 +87,14 @@ class DistinctUniformSampler(Sampler):
         """The generator the draws come from (the buffer's, seeded by its ``seed``)."""
         return self._rng
 
+    def draw(self, storage: EpisodeStorage, batch_size: int) -> Tensor:
+        """The offsets (0 = oldest stored step) of one minibatch: B distinct, sorted; ``storage.live_slots`` maps
+        them to ring slots (`sample` does both; a caller drawing several minibatches at once maps them in one
+        call)."""
+        return sample_distinct(len(storage), batch_size, self._rng)
+
     def sample(self, storage: EpisodeStorage, batch_size: int) -> tuple[Tensor, dict]:
-        return storage.live_slots(sample_distinct(len(storage), batch_size, self._rng)), {}
+        return storage.live_slots(self.draw(storage, batch_size)), {}
 
     def _empty(self) -> None:
         pass
