@@ -23,7 +23,7 @@ LOSS_ATOL = 1e-4
 
 
 def _trainer(fused: bool, compile_graph: bool = True, on_nonfinite: str = "stop", lr: float = 1e-3,
-             steps_per_graph: int = 4) -> VRACERTrainer:
+             steps_per_graph: int = 4, ends_per_step: int = 16) -> VRACERTrainer:
     torch.manual_seed(3)
     ac = make_actor_critic(4, 1, output_init_scale=1.0)
     buffer = ReFERReplayBuffer(800, batch_size=32, max_episode_steps=40, block_size=8, seed=5, compile=False,
@@ -38,7 +38,7 @@ def _trainer(fused: bool, compile_graph: bool = True, on_nonfinite: str = "stop"
         from navrl.vracer.fused_step import FusedVRACERStep
 
         trainer._fused = FusedVRACERStep(loss, buffer, optimizer, compile=compile_graph,
-                                         steps_per_graph=steps_per_graph)
+                                         steps_per_graph=steps_per_graph, ends_per_step=ends_per_step)
     return trainer
 
 
@@ -90,7 +90,7 @@ def test_several_steps_per_graph_are_the_eager_steps(one_thread, compile_graph):
     eager, fused = _trainer(False), _trainer(True, compile_graph)
     calls = []
     graph = fused._fused._graph
-    fused._fused._graph = lambda *a: calls.append(len(a[6])) or graph(*a)
+    fused._fused._graph = lambda ends: lambda *a: calls.append(len(a[6])) or graph(ends)(*a)
     for n in (13, 9, 18):  # 40 steps, as a run's batches owe them
         e, f = eager.take_steps(n), fused.take_steps(n)
     assert sum(calls) == 40 and calls.count(4) >= 5  # blocks of 4 did happen, around the periodic passes
@@ -100,6 +100,26 @@ def test_several_steps_per_graph_are_the_eager_steps(one_thread, compile_graph):
     sa, sb = eager.buffer.storage, fused.buffer.storage
     torch.testing.assert_close(sa._ep_final_value, sb._ep_final_value, rtol=RTOL, atol=ATOL)  # V(s_T) refreshed
     assert not torch.equal(sa._ep_final_value, _trainer(False).buffer.storage._ep_final_value)
+
+
+@pytest.mark.numerics
+def test_minibatches_with_more_truncated_ends_than_the_graph_refreshes_take_the_every_row_graph(one_thread):
+    """The graph refreshes V(s_T) on ``ends_per_step`` rows a minibatch; with one, the minibatches that sample no
+    or one truncated end take it and those that sample two or more the graph that refreshes every row: both the
+    eager steps (which refresh exactly the sampled ends)."""
+    eager, fused = _trainer(False), _trainer(True, compile_graph=False, ends_per_step=1)
+    seen, choose = [], fused._fused._ends
+    fused._fused._ends = lambda slots: seen.append((choose(slots), fused.buffer.storage.truncated_ends(slots)
+                                                    .sum(-1).tolist())) or seen[-1][0]
+    for n in (13, 9, 18):
+        eager.take_steps(n), fused.take_steps(n)
+    counts = [c for _, per_step in seen for c in per_step]
+    assert {0, 1} <= set(counts) and max(counts) >= 2  # the three cases happened
+    assert all((ends == 1) == (max(per_step) <= 1) for ends, per_step in seen)
+    assert {ends for ends, _ in seen} == {1, 32}
+    _assert_same(eager, fused)
+    torch.testing.assert_close(eager.buffer.storage._ep_final_value, fused.buffer.storage._ep_final_value,
+                               rtol=RTOL, atol=ATOL)
 
 
 def test_a_graph_of_steps_stops_where_the_eager_steps_stop(one_thread):

@@ -415,6 +415,11 @@ class EpisodeStorage(Storage):
         final_value)`` (for a caller that does it inside its own graph, `navrl.vracer.fused_step`)."""
         return self._row_episode, self._ep_final_obs, self._ep_final_value
 
+    def truncated_ends(self, slots: Tensor) -> Tensor:
+        """Which of ring ``slots`` are the last step of a truncated (timed-out) episode, whose ``V(s_T)`` a replay
+        of the slot refreshes."""
+        return (self._row_flags[slots] & _TRUNCATED) != 0
+
     def set_far_count(self, count: int) -> None:
         """The far-policy count as a caller that updated it inside its own graph computed it."""
         self._far_count = int(count)

@@ -71,7 +71,7 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
                       slots: Tensor, schedule: Tensor, hyper: Tensor, memory: tuple[Tensor, ...],
                       final: tuple[Tensor, ...] | None, follow: Tensor, identity: int, settings: tuple,
                       columns: tuple[tuple[int, int], ...], obs_shape: tuple[int, ...], kl_direction: str,
-                      betas: tuple[float, float], eps: float) -> tuple[Tensor, Tensor, Tensor]:
+                      betas: tuple[float, float], eps: float, ends: int) -> tuple[Tensor, Tensor, Tensor]:
     """``k = len(slots)`` V-RACER + ReF-ER gradient steps, each the eager step's sequence: the body
     :class:`FusedVRACERStep` compiles (one graph for ``k`` steps).
 
@@ -81,8 +81,10 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
     1. ``lr = lr_0 / (1 + A k_i)``, ``c_max = 1 + C / (1 + A k_i)``, the current ``beta`` (float64, as the host's);
     2. gather the rows and Retrace targets; the V-RACER surrogate and its gradient; the finite check;
     3. Adam, then the memory's replay update (``rho``, ``V``, targets, Retrace coefficients, far count);
-    4. ``V(s_T)`` of the sampled truncated episode ends with the updated network, and their coefficients
-       (``final`` given: the memory's `EpisodeStorage.final_value_inputs`);
+    4. ``V(s_T)`` of the sampled truncated episode ends with the updated network, and their coefficients and
+       block summaries (``final`` given: the memory's `EpisodeStorage.final_value_inputs`), on ``ends`` rows of
+       the minibatch: its truncated ends first (the caller guarantees at most ``ends`` a minibatch), then rows whose
+       writes store what is there;
     5. ReF-ER's schedule: ``beta`` from the memory's far fraction (rule 2), ``k += 1``, the memory's ``c_max``.
 
     A step that is not finite, and every later step of the graph, applies nothing (masks, no branches).
@@ -123,18 +125,23 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
         far_delta, truncated = update_replayed_slots(replay, rows, row_flags, table, index, values[3], values[4],
                                                      targets, *settings, apply=apply)
         far_count = far_count + far_delta.to(torch.float64).sum()
-        if final is not None:  # V(s_T) of the sampled truncated ends (each episode's last step: distinct)
+        if final is not None:  # V(s_T) of the sampled truncated ends: at most `ends` of them (the host checked)
             row_episode, final_obs, final_value = final
-            episodes = row_episode[index]
+            position = torch.sort(torch.logical_not(truncated).to(torch.uint8), stable=True).indices[:ends]
+            valid, end_slots = truncated[position], index[position]  # the ends first, then other (distinct) slots
+            episodes = row_episode[end_slots]
             v_final = forward(params, buffers, final_obs[episodes].reshape(-1, *obs_shape))[2].reshape(-1)
-            # old + (-old) = 0 and 0 + V = V exactly; other slots of the same episodes add exact zeros
-            final_value.index_put_((episodes,), torch.where(truncated, -final_value[episodes], 0.0), accumulate=True)
-            final_value.index_put_((episodes,), torch.where(truncated, v_final.to(final_value.dtype), 0.0),
+            # old + (-old) = 0 and 0 + V = V exactly; the other rows (maybe of the same episodes) add exact zeros
+            final_value.index_put_((episodes,), torch.where(valid, -final_value[episodes], 0.0), accumulate=True)
+            final_value.index_put_((episodes,), torch.where(valid, v_final.to(final_value.dtype), 0.0),
                                    accumulate=True)
-            a, b = leaf_coefficients(index, rows, replay, row_flags, row_episode, final_value, reward_col,
+            a, b = leaf_coefficients(end_slots, rows, replay, row_flags, row_episode, final_value, reward_col,
                                      reward_scale, gamma, size)
-            table.index_put_((index,), torch.where(truncated.unsqueeze(-1), torch.stack([a, b], -1), table[index]))
-            refresh_blocks_(table, torch.div(index, offsets.shape[0], rounding_mode="floor"), offsets, layout)
+            table.index_put_((end_slots,), torch.where(valid.unsqueeze(-1), torch.stack([a, b], -1),
+                                                       table[end_slots]))
+            # the ends' blocks; the other rows refresh the scratch block, whose summary nothing reads
+            blocks = torch.where(valid, torch.div(end_slots, offsets.shape[0], rounding_mode="floor"), layout[1])
+            refresh_blocks_(table, blocks, offsets, layout)
         beta = torch.where(apply, update_beta(beta, far_count / stored, tolerance, eta), beta)
         k = torch.where(apply, k + 1.0, k)
         c_next = 1.0 + clip / (1.0 + anneal * k)
@@ -161,6 +168,13 @@ class FusedVRACERStep:
             host code for this graph is ~100 calls and ~400 allocations a step: ~0.44 ms of a ~2 ms step under
             the profiler (one thread), which the C++ host code removes (`benchmarks/bench_vracer_step.py` times
             both).  Its first compilation takes as long (104 against 105 s with a cold cache, measured).
+        ends_per_step: how many rows of a minibatch the graph refreshes ``V(s_T)`` on: its sampled truncated
+            episode ends (a timed-out episode's last step), then rows whose writes change nothing.  A memory holds
+            at most one such end in ``max_episode_steps`` steps (400 in this task: under 0.64 a minibatch of 256
+            on average), so 16 leaves essentially no minibatch out; one that has more (checked on the host before
+            every graph) is taken by a second graph that refreshes every row, compiled when first needed.  The eager
+            step refreshes exactly the ends; the whole minibatch (the default before 2026-12-23) cost three of the
+            step's eleven matrix products and ~20 % of its time.
 
     `steps` returns ``(applied, out)``: how many of the asked steps were applied (fewer: the next one was not
     finite, and nothing of it or after it was applied, memory included) and the scalars of the last applied step
@@ -172,7 +186,7 @@ class FusedVRACERStep:
                 "policy_scale", "beta", "c_max")
 
     def __init__(self, loss: VRACERLoss, buffer: ReFERReplayBuffer, optimizer: torch.optim.Optimizer,
-                 compile: bool = True, steps_per_graph: int = 4, cpp_wrapper: bool = True):
+                 compile: bool = True, steps_per_graph: int = 4, cpp_wrapper: bool = True, ends_per_step: int = 16):
         if loss.stack is not None:
             raise ValueError("FusedVRACERStep is a single run's step; stacked runs step with StackedVRACER")
         if not isinstance(optimizer, torch.optim.Adam) or len(optimizer.param_groups) != 1:
@@ -190,6 +204,8 @@ class FusedVRACERStep:
                              f"{type(buffer.sampler).__name__}: use the eager step")
         if steps_per_graph < 1:
             raise ValueError(f"steps_per_graph must be at least 1, got {steps_per_graph}")
+        if ends_per_step < 1:
+            raise ValueError(f"ends_per_step must be at least 1, got {ends_per_step}")
         self.net = loss.actor_critic
         names = {id(p): n for n, p in self.net.named_parameters()}
         if {id(p) for p in group["params"]} != set(names) or len(group["params"]) != len(names):
@@ -202,7 +218,10 @@ class FusedVRACERStep:
         self._params = {name: p.detach() for name, p in self._named}
         self._buffer_owners = [(name, *_owner(self.net, name)) for name, _ in self.net.named_buffers()]
         self._adam: tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]] | None = None
-        self._graph = _own_compiled_graph(cpp_wrapper) if compile else fused_steps_graph
+        self.ends_per_step = min(int(ends_per_step), buffer.batch_size)
+        # one graph per `ends` (its guards do not check constants): the usual one, and one for every row
+        self._graphs: dict[int, object] = {}
+        self._compile, self._cpp_wrapper = compile, cpp_wrapper
         self._constants: tuple | None = None
 
     def _state(self) -> tuple[dict[str, Tensor], dict[str, Tensor], dict[str, Tensor]]:
@@ -222,6 +241,19 @@ class FusedVRACERStep:
             m[name], v[name], t[name] = state["exp_avg"], state["exp_avg_sq"], state["step"]
         self._adam = m, v, t
         return m, v, t
+
+    def _graph(self, ends: int):
+        """The graph that refreshes ``V(s_T)`` on ``ends`` rows a minibatch (compiled on first use)."""
+        graph = self._graphs.get(ends)
+        if graph is None:
+            graph = self._graphs[ends] = _own_compiled_graph(self._cpp_wrapper) if self._compile else fused_steps_graph
+        return graph
+
+    def _ends(self, slots: Tensor) -> int:
+        """``ends_per_step``, or the whole minibatch if a minibatch of ``slots`` ``[k, B]`` holds more truncated
+        episode ends than that."""
+        most = int(self.buffer.storage.truncated_ends(slots).sum(-1).max())
+        return self.ends_per_step if most <= self.ends_per_step else slots.shape[-1]
 
     def _buffers(self) -> dict[str, Tensor]:
         """The network's buffers by name (read from their modules: a buffer reassigned there is seen)."""
@@ -269,10 +301,11 @@ class FusedVRACERStep:
         hyper = torch.tensor([base_lr, lr_anneal, schedule.clip, schedule.anneal, schedule.tolerance, schedule.eta],
                              dtype=torch.float64)
         m, v, t = self._state()
-        applied, after, scalars = self._graph(
+        ends = self._ends(slots) if refresh else 0
+        applied, after, scalars = self._graph(ends)(
             self.net, self._params, self._buffers(), m, v, t, slots, state, hyper, memory,
             storage.final_value_inputs() if refresh else None, storage.recurrence.follow, identity, settings,
-            columns, obs_shape, kl_direction, betas, eps)
+            columns, obs_shape, kl_direction, betas, eps, ends)
         applied = int(applied)
         last = min(applied, k - 1)  # the last applied step, or the one that failed
         out = dict(zip(self.OUT_KEYS, scalars[last].unbind(), strict=True))
