@@ -57,7 +57,8 @@ def synthetic_batch(n_envs: int, steps: int, episode_steps: int, obs_dim: int, a
 
 
 def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fused: bool = False,
-                   steps_per_call: int = 1, cpp_wrapper: bool = True, steps_per_graph: int = 4):
+                   steps_per_call: int = 1, cpp_wrapper: bool = True, steps_per_graph: int = 4,
+                   ends_per_step: int = 16):
     ac = make_actor_critic(args.obs_dim, args.action_dim, activation=args.activation)
     buffer = ReFERReplayBuffer(args.memory, batch_size=args.batch, max_episode_steps=args.episode_steps,
                                value_network=ac.value, obs_normalizer=ac.net.normalizer, compile=compile_buffer)
@@ -69,9 +70,9 @@ def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fu
     if adam == "compiled":
         optimizer.step = torch.compile(optimizer.step)
     trainer = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0, fused=fused)
-    if fused and (not cpp_wrapper or steps_per_graph != 4):  # the fused step's other host code / graph length
+    if fused and (not cpp_wrapper or steps_per_graph != 4 or ends_per_step != 16):  # another fused step
         trainer._fused = FusedVRACERStep(loss, buffer, optimizer, cpp_wrapper=cpp_wrapper,
-                                         steps_per_graph=steps_per_graph)
+                                         steps_per_graph=steps_per_graph, ends_per_step=ends_per_step)
     if steps_per_call == 1:
         return trainer.step
     step = lambda: trainer.take_steps(steps_per_call)  # noqa: E731
@@ -151,6 +152,8 @@ def main(argv=None):
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--iters", type=int, default=100)
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile variants")
+    parser.add_argument("--fused-only", action="store_true",
+                        help="of the compiled variants only the fused step's (a run's batch): faster to compile")
     parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
                         help="also profile STEPS steps of the previous default and of the fused step (torch.profiler, "
                              "self CPU time per op, top 15 each)")
@@ -168,17 +171,23 @@ def main(argv=None):
     }
     if not args.no_compile:
         t0 = time.perf_counter()
-        variants = {
+        variants = {} if args.fused_only else {
             "V-RACER compiled loss, fused Adam": make_full_step(args, True, False, "fused"),
             "V-RACER compiled loss+buffer, fused Adam": make_full_step(args, True, True, "fused"),
             "V-RACER compiled loss+buffer+Adam": make_full_step(args, True, True, "compiled"),
             "V-RACER fused: gather..Adam one graph, 1 step": make_full_step(args, True, True, "fused", True),
+        }
+        variants |= {
             "V-RACER fused, a run's batch (128 steps, 4 per graph)": make_full_step(args, True, True, "fused", True,
                                                                                     128),
+            "  the same, V(s_T) on every row (the cost before)": make_full_step(
+                args, True, True, "fused", True, 128, ends_per_step=args.batch),
             "  the same, Python host code (cpp_wrapper off)": make_full_step(args, True, True, "fused", True, 128,
                                                                              cpp_wrapper=False),
-            "  the same, 8 steps per graph": make_full_step(args, True, True, "fused", True, 128, steps_per_graph=8),
         }
+        if not args.fused_only:
+            variants["  the same, 8 steps per graph"] = make_full_step(args, True, True, "fused", True, 128,
+                                                                        steps_per_graph=8)
         for fn in variants.values():
             for _ in range(3):
                 fn()  # compile outside the timings
@@ -195,7 +204,10 @@ def main(argv=None):
         from torch.profiler import ProfilerActivity, profile
 
         for name in ("V-RACER compiled loss+buffer, fused Adam",
-                     "V-RACER fused, a run's batch (128 steps, 4 per graph)"):
+                     "V-RACER fused, a run's batch (128 steps, 4 per graph)",
+                     "  the same, V(s_T) on every row (the cost before)"):
+            if name not in fns:
+                continue
             fn = fns[name]
             calls = max(1, args.profile // getattr(fn, "steps", 1))  # a batch variant takes `steps` steps a call
             steps = calls * getattr(fn, "steps", 1)

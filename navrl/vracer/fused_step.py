@@ -11,12 +11,17 @@ time is in those calls and in dynamo's guards before each compiled one, not in t
     finite = isfinite(loss + sum of every gradient)                the eager step's all_finite
     p, m, v, t = Adam(p, m, v, t, grads, lr)    if finite           torch's Adam update, in place
     rho, V, Q_ret -> memory; Retrace coefficients, summaries  if finite   the memory's own kernel
+    V(s_T) of the sampled truncated ends -> memory                 the eager step's finish_replay_update
 
-then the eager step's host-side rest (the far count, ``ReFERReplayBuffer.finish_replay_update``: V(s_T) of sampled
-truncated ends, beta, c_max, the periodic passes).  Nothing of the algorithm changes: the same slots (the
-sampler's own draw), the same surrogate (:func:`~navrl.vracer.loss.vracer_core`), the same Adam update and state
-(the ``torch.optim.Adam`` object keeps ``exp_avg``/``exp_avg_sq``/``step``, so checkpoints are unchanged), the same
-ReF-ER updates (:func:`~navrl.vracer.episode_storage.update_replayed_slots`).  The results equal the eager step's to
+then, in the graph too, the rest of the eager step's ``ReFERReplayBuffer.finish_replay_update`` (the far count,
+beta, c_max); the periodic passes stay on the host, between graphs.  ``V(s_T)`` is refreshed where the eager step
+refreshes it, at the sampled last steps of timed-out episodes, on a fixed number of rows a minibatch (see
+``FusedVRACERStep(ends_per_step=...)``): the graph's shapes are static, and such ends are rare.
+
+Nothing of the algorithm changes: the same slots (the sampler's own draw), the same surrogate
+(:func:`~navrl.vracer.loss.vracer_core`), the same Adam update and state (the ``torch.optim.Adam`` object keeps
+``exp_avg``/``exp_avg_sq``/``step``, so checkpoints are unchanged), the same ReF-ER updates
+(:func:`~navrl.vracer.episode_storage.update_replayed_slots`).  The results equal the eager step's to
 float rounding (the two associate sums differently; ``tests/test_fused_step.py`` states the tolerance).
 
 Why ``torch.func.grad_and_value`` rather than ``backward()``: the functional gradient traces into the same graph as
@@ -173,8 +178,8 @@ class FusedVRACERStep:
             at most one such end in ``max_episode_steps`` steps (400 in this task: under 0.64 a minibatch of 256
             on average), so 16 leaves essentially no minibatch out; one that has more (checked on the host before
             every graph) is taken by a second graph that refreshes every row, compiled when first needed.  The eager
-            step refreshes exactly the ends; the whole minibatch (the default before 2026-12-23) cost three of the
-            step's eleven matrix products and ~20 % of its time.
+            step refreshes exactly the ends; refreshing every row (what the graph did until 2026-12-23) takes three of
+            the step's eleven matrix products and ~1.14× the step's time (`benchmarks/bench_fused_ends.py`).
 
     `steps` returns ``(applied, out)``: how many of the asked steps were applied (fewer: the next one was not
     finite, and nothing of it or after it was applied, memory included) and the scalars of the last applied step
