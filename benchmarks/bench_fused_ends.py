@@ -5,7 +5,8 @@ This machine's speed drifts by up to a third within minutes, more than the diffe
 trainers take turns in short bursts and the figure is the median of the per-pair ratios (each pair ran within
 a second or two of itself), with the medians of each.  Both step a full synthetic memory
 (``bench_vracer_step.synthetic_batch``: 400-step episodes, every other one truncated, so about 0.32 truncated ends
-a minibatch of 256), B = 256, 4 observations, 2 actions, four steps a graph, C++ host code.
+a minibatch of 256), B = 256, 4 observations, 2 actions, four steps a graph, C++ host code: the trainer of
+``bench_vracer_step.make_full_step``.
 
     python benchmarks/bench_fused_ends.py [--memory 65536] [--pairs 24] [--steps 128] [--threads 2]
 """
@@ -13,33 +14,20 @@ a minibatch of 256), B = 256, 4 observations, 2 actions, four steps a graph, C++
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import statistics
 import time
 
 import torch
-from bench_vracer_step import synthetic_batch
-
-from navrl.vracer.fused_step import FusedVRACERStep
-from navrl.vracer.learner import VRACERTrainer
-from navrl.vracer.loss import VRACERLoss
-from navrl.vracer.networks import make_actor_critic
-from navrl.vracer.replay import ReFERReplayBuffer
+from bench_vracer_step import make_full_step
 
 
-def trainer(memory: int, ends: int, seed: int = 0) -> VRACERTrainer:
-    torch.manual_seed(seed)
-    episode = 400
-    ac = make_actor_critic(4, 2, activation="softsign")
-    buffer = ReFERReplayBuffer(memory, batch_size=256, max_episode_steps=episode, value_network=ac.value,
-                               obs_normalizer=ac.net.normalizer, compile=False)
-    buffer.extend(synthetic_batch(math.ceil(memory / episode) + 1, episode, episode, 4, 2, 0))
-    loss = VRACERLoss(ac.net, compile=False)
-    optimizer = torch.optim.Adam(ac.net.parameters(), lr=1e-4, fused=True)
-    tr = VRACERTrainer(buffer, loss, optimizer, warmup_frames=0, fused=False)
-    tr._fused = FusedVRACERStep(loss, buffer, optimizer, ends_per_step=ends)
-    return tr
+def batch_of_steps(memory: int, ends: int, steps: int):
+    """``steps`` fused steps a call (`bench_vracer_step.make_full_step`'s trainer, as a run builds it)."""
+    torch.manual_seed(0)
+    shape = argparse.Namespace(memory=memory, batch=256, episode_steps=400, obs_dim=4, action_dim=2,
+                               activation="softsign")
+    return make_full_step(shape, True, True, "fused", fused=True, steps_per_call=steps, ends_per_step=ends)
 
 
 def main(argv=None) -> None:
@@ -52,16 +40,16 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {os.cpu_count()} cpus, {args.threads} threads, memory {args.memory}, "
           f"load average {os.getloadavg()[0]:.2f}")
-    trainers = {16: trainer(args.memory, 16), 256: trainer(args.memory, 256)}
-    for ends, tr in trainers.items():
+    bursts = {16: batch_of_steps(args.memory, 16, args.steps), 256: batch_of_steps(args.memory, 256, args.steps)}
+    for ends, burst in bursts.items():
         t = time.perf_counter()
-        tr.take_steps(128)
-        print(f"ends_per_step={ends}: first 128 steps (compilation included) {time.perf_counter() - t:.1f} s")
-    rates: dict[int, list[float]] = {ends: [] for ends in trainers}
+        burst()
+        print(f"ends_per_step={ends}: first {args.steps} steps (compilation included) {time.perf_counter() - t:.1f} s")
+    rates: dict[int, list[float]] = {ends: [] for ends in bursts}
     for pair in range(args.pairs):
-        for ends, tr in (trainers.items() if pair % 2 == 0 else reversed(trainers.items())):  # alternate who leads
+        for ends, burst in (bursts.items() if pair % 2 == 0 else reversed(bursts.items())):  # alternate who leads
             t = time.perf_counter()
-            tr.take_steps(args.steps)
+            burst()
             rates[ends].append(args.steps / (time.perf_counter() - t))
     ratios = [a / b for a, b in zip(rates[16], rates[256], strict=True)]
     for ends, r in rates.items():
