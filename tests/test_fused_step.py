@@ -109,8 +109,13 @@ def test_minibatches_with_more_truncated_ends_than_the_graph_refreshes_take_the_
     eager steps (which refresh exactly the sampled ends)."""
     eager, fused = _trainer(False), _trainer(True, compile_graph=False, ends_per_step=1)
     seen, choose = [], fused._fused._ends
-    fused._fused._ends = lambda slots: seen.append((choose(slots), fused.buffer.storage.truncated_ends(slots)
-                                                    .sum(-1).tolist())) or seen[-1][0]
+
+    def recorded(slots):  # which graph each call took, and the ends of its minibatches
+        ends = choose(slots)
+        seen.append((ends, fused.buffer.storage.truncated_ends(slots).sum(-1).tolist()))
+        return ends
+
+    fused._fused._ends = recorded
     for n in (13, 9, 18):
         eager.take_steps(n), fused.take_steps(n)
     counts = [c for _, per_step in seen for c in per_step]
