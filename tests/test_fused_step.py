@@ -127,6 +127,20 @@ def test_minibatches_with_more_truncated_ends_than_the_graph_refreshes_take_the_
                                rtol=RTOL, atol=ATOL)
 
 
+@pytest.mark.parametrize("fraction", [0.0, 0.02, 0.3, 1.0])
+def test_the_ends_a_graph_refreshes_come_first_in_row_order(fraction):
+    """`ends_first` is the stable partition of a minibatch's rows, ends first: the first ``ends`` of
+    ``sort(~truncated, stable=True)``, whatever the number of ends (none, a few, more than ``ends``, all)."""
+    from navrl.vracer.fused_step import ends_first
+
+    generator = torch.Generator().manual_seed(7)
+    for _ in range(20):
+        truncated = torch.rand(256, generator=generator) < fraction
+        for ends in (1, 16, 256):
+            expected = torch.sort(torch.logical_not(truncated).to(torch.uint8), stable=True).indices[:ends]
+            assert torch.equal(ends_first(truncated, ends), expected)
+
+
 def test_a_graph_of_steps_stops_where_the_eager_steps_stop(one_thread):
     """A learning rate that blows the weights up after the first step: the eager steps raise at step 1, and so
     does a graph of 4, having applied exactly the first step (nothing of the second, the memory included)."""

@@ -44,7 +44,7 @@ from navrl.vracer.refer import annealed, update_beta
 from navrl.vracer.replay import DistinctUniformSampler, ReFERReplayBuffer
 from navrl.vracer.retrace import refresh_blocks_
 
-__all__ = ["FusedVRACERStep", "adam_update_", "fused_steps_graph"]
+__all__ = ["FusedVRACERStep", "adam_update_", "ends_first", "fused_steps_graph"]
 
 
 def adam_update_(params: dict[str, Tensor], grads: dict[str, Tensor], exp_avg: dict[str, Tensor],
@@ -132,7 +132,7 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
         far_count = far_count + far_delta.to(torch.float64).sum()
         if final is not None:  # V(s_T) of the sampled truncated ends: at most `ends` of them (the host checked)
             row_episode, final_obs, final_value = final
-            position = torch.sort(torch.logical_not(truncated).to(torch.uint8), stable=True).indices[:ends]
+            position = ends_first(truncated, ends)
             valid, end_slots = truncated[position], index[position]  # the ends first, then other (distinct) slots
             episodes = row_episode[end_slots]
             v_final = forward(params, buffers, final_obs[episodes].reshape(-1, *obs_shape))[2].reshape(-1)
@@ -154,6 +154,21 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
         applied = applied + apply.to(torch.int64)
         scalars.append(torch.stack([values[0], values[1], values[2], *values[5:], beta_f[0], c_max_f[0]]))
     return applied, torch.stack([k, beta, far_count]), torch.stack(scalars)
+
+
+def ends_first(truncated: Tensor, ends: int) -> Tensor:
+    """The first ``ends`` rows of a minibatch with its truncated episode ends first: the rows where ``truncated``
+    holds, in order, then the others, in order; ``torch.sort(~truncated, stable=True).indices[:ends]`` without the
+    sort (a stable sort of 256 flags was ~5 % of the graph's time under the profiler; this is a cumulative sum and
+    a scatter).
+
+    Row ``i`` goes to place ``c_i - 1`` if it is an end (``c_i``: the ends up to and including it), else to
+    ``n + i - c_i`` (``n``: all the ends; ``i - c_i``: the other rows before it): a permutation, inverted by one
+    scatter with no repeated index."""
+    row = torch.arange(truncated.shape[0], device=truncated.device)
+    before = torch.cumsum(truncated.to(torch.int64), 0)
+    place = torch.where(truncated, before - 1, before[-1] + row - before)
+    return torch.empty_like(row).scatter_(0, place, row)[:ends]
 
 
 class FusedVRACERStep:
