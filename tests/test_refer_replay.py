@@ -223,6 +223,25 @@ def test_sample_distinct_is_uniform_over_subsets():
         sample_distinct(5, 6, g)
 
 
+@pytest.mark.parametrize("n", [300, 65_536])
+def test_a_distinct_draw_is_the_first_distinct_values_of_the_generators_stream(n):
+    """`sample_distinct` is the first 256 distinct values of the generator's uniform stream, sorted, redraws
+    included (most draws redraw at n = 300, about 40 % at 65,536), and leaves the generator where that stream
+    ends: what the letter's sampler draws, whatever the implementation."""
+
+    def by_torch(generator):
+        out = torch.randint(n, (256,), generator=generator)
+        while (out := torch.unique(out)).numel() < 256:
+            out = torch.cat([out, torch.randint(n, (256 - out.numel(),), generator=generator)])
+        return out
+
+    ours, theirs = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    for _ in range(50):
+        drawn, expected = sample_distinct(n, 256, ours), by_torch(theirs)
+        assert drawn.dtype == expected.dtype and torch.equal(drawn, expected)
+    assert torch.equal(ours.get_state(), theirs.get_state())
+
+
 def test_draws_mapped_at_once_are_the_samplers_minibatches():
     """What the fused step does (`DistinctUniformSampler.draw` k times, then one `live_slots` over all k) gives the
     minibatches that k calls of `sample` give from the same generator state, on a wrapped ring."""
