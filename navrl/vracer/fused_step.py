@@ -159,8 +159,8 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
 def ends_first(truncated: Tensor, ends: int) -> Tensor:
     """The first ``ends`` rows of a minibatch with its truncated episode ends first: the rows where ``truncated``
     holds, in order, then the others, in order; ``torch.sort(~truncated, stable=True).indices[:ends]`` without the
-    sort (a stable sort of 256 flags was ~5 % of the graph's time under the profiler; this is a cumulative sum and
-    a scatter).
+    sort: a cumulative sum and one scatter where a stable sort of all 256 flags ran every step for 16 rows
+    (docs/benchmarks.md, "The ends without a sort").
 
     Row ``i`` goes to place ``c_i - 1`` if it is an end (``c_i``: the ends up to and including it), else to
     ``n + i - c_i`` (``n``: all the ends; ``i - c_i``: the other rows before it): a permutation, inverted by one
