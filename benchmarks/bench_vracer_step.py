@@ -77,6 +77,7 @@ def make_full_step(args, compile_loss: bool, compile_buffer: bool, adam: str, fu
         return trainer.step
     step = lambda: trainer.take_steps(steps_per_call)  # noqa: E731
     step.steps = steps_per_call  # timed per step
+    step.trainer = trainer  # for probes that compare trainers' weights
     return step
 
 

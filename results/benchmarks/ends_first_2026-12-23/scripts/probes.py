@@ -10,13 +10,15 @@ Run from the repository root (``PYTHONPATH`` set to the tree measured); each pri
     python .../probes.py kernels                                                   # torch.profiler, kernel level
     python .../probes.py run --sort -- --no-progress --episodes 2001 --eval-every 2000 --final-eval-episodes 100
     python .../probes.py run --time-graph -- --no-progress --episodes 6000 --eval-every 100000 ...
+    python .../probes.py pyspy results/benchmarks/ends_first_2026-12-23/pyspy_5000ep_main.txt.gz
 
 `ends`, `same`, `inductor` and `kernels` step V-RACER trainers on a full synthetic 2^16-step memory of 400-step
 episodes (``benchmarks/bench_vracer_step.make_full_step``), B = 256, 4 observations, 2 actions, 128 fused steps a
 burst, four to a graph, two threads; variants take turns in bursts (who leads alternates), and the figure is the
 median of the per-pair ratios.  `run` is ``recipes/train_velocity.py`` with the graph's ends chosen by the old sort
 (``--sort``) or with the graph's calls timed (``--time-graph``: seconds in the compiled graph against the rest of
-`FusedVRACERStep.steps`, printed at exit).
+`FusedVRACERStep.steps`, printed at exit).  `pyspy` splits the samples of a ``py-spy record --format raw`` file
+that fall in `FusedVRACERStep.steps` by what it called.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import argparse
 import ast
 import atexit
 import collections
+import gzip
+import re
 import runpy
 import statistics
 import sys
@@ -72,8 +76,7 @@ def trainer(options: dict | None = None, ends_first=None, steps: int = 128):
               flush=True)
     finally:
         fs._own_compiled_graph = own
-    held = [c.cell_contents for c in burst.__closure__ if hasattr(c.cell_contents, "buffer")][0]
-    return burst, held
+    return burst, burst.trainer
 
 
 def alternate(bursts: dict, pairs: int, steps: int = 128) -> None:
@@ -100,6 +103,7 @@ def main(argv=None) -> None:
     q.add_argument("options", nargs="+", help="inductor options as Python dicts")
     q.add_argument("--pairs", type=int, default=16)
     sub.add_parser("kernels")
+    sub.add_parser("pyspy").add_argument("raw", help="a py-spy raw file (.txt or .txt.gz)")
     r = sub.add_parser("run")
     r.add_argument("--sort", action="store_true")
     r.add_argument("--time-graph", action="store_true")
@@ -141,8 +145,28 @@ def main(argv=None) -> None:
         print("256 steps under torch.profiler, self CPU time:")
         for name, us in shares.most_common(25):
             print(f"{us / 1e3:8.1f} ms {us / total:6.1%} {calls[name]:6d} calls  {name[:80]}")
+    elif args.what == "pyspy":
+        pyspy(args.raw)
     else:
         run(args)
+
+
+def pyspy(raw: str) -> None:
+    """Shares of the samples inside `FusedVRACERStep.steps`, by the function it called (its call line)."""
+    text = (gzip.open(raw, "rt") if raw.endswith(".gz") else open(raw)).read()
+    callees, inside = collections.Counter(), 0
+    for line in text.splitlines():
+        stack, _, count = line.rpartition(" ")
+        frames = stack.split(";")
+        at = next((i for i, f in enumerate(frames) if f.startswith("FusedVRACERStep.steps ")), None)
+        if at is None:
+            continue
+        inside += int(count)
+        callee = frames[at + 1] if at + 1 < len(frames) else "(its own lines)"
+        callees[re.sub(r" \(.*", "", callee)] += int(count)
+    print(f"{inside} samples in FusedVRACERStep.steps, by callee:")
+    for name, n in callees.most_common(8):
+        print(f"{n / inside:6.1%}  {name}")
 
 
 def run(args) -> None:
