@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import io
+
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from torch._dynamo.callback import callback_handler
+from tqdm import tqdm
 
-from navrl.experiment.monitor import EpisodeRecord, ResumableTensorboardLogger
+from navrl.experiment.monitor import COMPILE_NOTICE, EpisodeRecord, ResumableTensorboardLogger, compile_notice
 
 
 def _scalars(logdir, tag):
@@ -60,3 +64,34 @@ def test_resumed_run_drops_steps_logged_after_the_checkpoint(tmp_path):
     steps = _scalars(tmp_path / "run", "x")
     assert [s for s, _ in steps] == list(range(1, 13))  # no gap, no duplicate
     assert dict(steps)[8] == 108.0  # the resumed values win
+
+
+def test_the_progress_bar_says_it_is_compiling_while_torch_compile_works_then_shows_its_values_again():
+    out = io.StringIO()
+    bar = tqdm(total=10, file=out, mininterval=0)
+    bar.set_postfix(success="1.0%")
+    during = []
+
+    def spy(_args=None):  # registered after the notice's own callback, so it runs after it
+        during.append(bar.postfix)
+
+    def double_plus_one(x):
+        return 2 * x + 1
+
+    with compile_notice(bar):
+        callback_handler.register_start_callback(spy)
+        try:
+            assert torch.equal(torch.compile(double_plus_one, backend="eager")(torch.ones(3)), torch.full((3,), 3.0))
+        finally:
+            callback_handler.remove_start_callback(spy)
+        assert bar.postfix == "success=1.0%"  # back once the compile ended
+    assert during == [COMPILE_NOTICE]
+    assert COMPILE_NOTICE in out.getvalue()
+    bar.close()
+
+
+def test_a_disabled_progress_bar_gets_no_compile_notice():
+    bar = tqdm(total=10, disable=True)
+    before = (list(callback_handler.start_callbacks), list(callback_handler.end_callbacks))
+    with compile_notice(bar):
+        assert (callback_handler.start_callbacks, callback_handler.end_callbacks) == before

@@ -8,6 +8,8 @@ All scalars share one step axis: the number of training episodes finished so far
 from __future__ import annotations
 
 import io
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torchrl.record.loggers import TensorboardLogger
@@ -41,6 +43,46 @@ class ResumableTensorboardLogger(TensorboardLogger):
         buf.seek(0)
         image = np.asarray(Image.open(buf).convert("RGB"))
         self.experiment.add_image(tag, image, global_step=step, dataformats="HWC")
+
+
+#: what the progress bar says while torch.compile works
+COMPILE_NOTICE = "compiling: about a minute the first time on a machine, cached after"
+
+
+@contextmanager
+def compile_notice(bar) -> Iterator[None]:
+    """While ``torch.compile`` compiles inside the block, the tqdm ``bar``'s postfix says so, then comes back.
+
+    A run's first gradient steps compile the fused V-RACER step: about a minute on two cores when inductor's cache
+    has no copy (the first run on a machine, or after the step's code changed), a few seconds when it has. Without
+    a word the bar stands still at its last rate all that time, and a first run looks hung. Dynamo's compile start
+    and end callbacks carry the notice; a disabled bar (``--no-progress``) or a torch without them shows nothing.
+    """
+    try:
+        from torch._dynamo.callback import callback_handler
+    except ImportError:  # another torch: no notice, nothing else changes
+        callback_handler = None
+    if bar.disable or callback_handler is None:
+        yield
+        return
+    saved: list[str] = []
+
+    def start(_args=None) -> None:
+        saved.append(bar.postfix)
+        bar.set_postfix_str(COMPILE_NOTICE, refresh=True)
+
+    def end(_args=None) -> None:
+        if saved:
+            bar.postfix = saved.pop()
+            bar.refresh()
+
+    callback_handler.register_start_callback(start)
+    callback_handler.register_end_callback(end)
+    try:
+        yield
+    finally:
+        callback_handler.remove_start_callback(start)
+        callback_handler.remove_end_callback(end)
 
 
 class EpisodeRecord:

@@ -40,6 +40,7 @@ from navrl.vracer.learner import NonFiniteError
 from .config import RunConfig, parse_args, task_of
 from .factories import check_backend, make_collector
 from .learner import Learner, LearnerGroup, SingleLearner
+from .monitor import compile_notice
 from .run import Run, RunStopped, summary_text
 
 __all__ = ["LOG_INTERVAL_S", "main", "train", "train_runs"]
@@ -184,42 +185,43 @@ def _loop(members: list[_Member], group: LearnerGroup, show: bool, position: int
     live = [m for m in members if m.summary is None]
     trained = bool(live)
     try:
-        for m in live:
-            if m.run.done:  # resumed at its budget: only the outputs are missing
-                _finish(m, group, phases)
-        live = [m for m in live if m.summary is None]
-        while live:
-            t = time.perf_counter()
-            batches = {}
+        with compile_notice(bar):  # the bar says so while the first steps compile
             for m in live:
-                with group.rng(m.index):
-                    data = next(m.batches)
-                bar.update(m.run.record_batch(data))
-                batches[m.index] = data
-            t1 = time.perf_counter()
-            group.update(batches)
-            t2 = time.perf_counter()
-            for m in live:
-                m.collector.update_policy_weights_()
-                learner = m.learner
-                if t2 - m.last_log > LOG_INTERVAL_S and learner.steps_done > m.steps0:
-                    elapsed = t2 - m.run.t0
-                    m.run.log_diagnostics(learner.diagnostics() | group.speed_scalars(elapsed) | {
-                        "train/frames": learner.frames,
-                        "speed/env_frames_per_s": (learner.frames - m.frames0) / elapsed,
-                        "speed/gradient_steps_per_s": (learner.steps_done - m.steps0) / elapsed})
-                    m.last_log = t2
-                    if len(members) == 1:
-                        bar.set_postfix(success=f"{m.run.record.recent_success_rate():.1%}", **learner.progress())
-                    else:
-                        bar.set_postfix(live=len(live), **group.progress(elapsed))
-                m.run.after_batch(learner.policy, partial(_save, m, group))
-                if m.run.done:
+                if m.run.done:  # resumed at its budget: only the outputs are missing
                     _finish(m, group, phases)
-            phases["collect"] += t1 - t
-            phases["learn"] += t2 - t1
-            phases["after_batch"] += time.perf_counter() - t2
             live = [m for m in live if m.summary is None]
+            while live:
+                t = time.perf_counter()
+                batches = {}
+                for m in live:
+                    with group.rng(m.index):
+                        data = next(m.batches)
+                    bar.update(m.run.record_batch(data))
+                    batches[m.index] = data
+                t1 = time.perf_counter()
+                group.update(batches)
+                t2 = time.perf_counter()
+                for m in live:
+                    m.collector.update_policy_weights_()
+                    learner = m.learner
+                    if t2 - m.last_log > LOG_INTERVAL_S and learner.steps_done > m.steps0:
+                        elapsed = t2 - m.run.t0
+                        m.run.log_diagnostics(learner.diagnostics() | group.speed_scalars(elapsed) | {
+                            "train/frames": learner.frames,
+                            "speed/env_frames_per_s": (learner.frames - m.frames0) / elapsed,
+                            "speed/gradient_steps_per_s": (learner.steps_done - m.steps0) / elapsed})
+                        m.last_log = t2
+                        if len(members) == 1:
+                            bar.set_postfix(success=f"{m.run.record.recent_success_rate():.1%}", **learner.progress())
+                        else:
+                            bar.set_postfix(live=len(live), **group.progress(elapsed))
+                    m.run.after_batch(learner.policy, partial(_save, m, group))
+                    if m.run.done:
+                        _finish(m, group, phases)
+                phases["collect"] += t1 - t
+                phases["learn"] += t2 - t1
+                phases["after_batch"] += time.perf_counter() - t2
+                live = [m for m in live if m.summary is None]
     except (CollectorWorkerError, NonFiniteError) as err:
         raise _stopped(live, err) from err
     finally:
