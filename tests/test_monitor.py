@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 import io
+import types
 
+import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-from torch._dynamo.callback import callback_handler
 from tqdm import tqdm
 
 from navrl.experiment.monitor import COMPILE_NOTICE, EpisodeRecord, ResumableTensorboardLogger, compile_notice
+
+try:  # torch's compile callbacks carry the notice; without them it shows nothing and these tests skip
+    from torch._dynamo.callback import callback_handler
+except ImportError:
+    callback_handler = None
+needs_callbacks = pytest.mark.skipif(callback_handler is None, reason="this torch has no dynamo compile callbacks")
 
 
 def _scalars(logdir, tag):
@@ -66,6 +73,20 @@ def test_resumed_run_drops_steps_logged_after_the_checkpoint(tmp_path):
     assert dict(steps)[8] == 108.0  # the resumed values win
 
 
+def _fresh_compiled(fn):
+    """``fn`` compiled anew: dynamo caches by code object, so a copy of the code compiles again on every call."""
+    return torch.compile(types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__), backend="eager")
+
+
+def _double_plus_one(x):
+    return 2 * x + 1
+
+
+def _callbacks():
+    return list(callback_handler.start_callbacks), list(callback_handler.end_callbacks)
+
+
+@needs_callbacks
 def test_the_progress_bar_says_it_is_compiling_while_torch_compile_works_then_shows_its_values_again():
     out = io.StringIO()
     bar = tqdm(total=10, file=out, mininterval=0)
@@ -75,23 +96,50 @@ def test_the_progress_bar_says_it_is_compiling_while_torch_compile_works_then_sh
     def spy(_args=None):  # registered after the notice's own callback, so it runs after it
         during.append(bar.postfix)
 
-    def double_plus_one(x):
-        return 2 * x + 1
-
+    before = _callbacks()
     with compile_notice(bar):
         callback_handler.register_start_callback(spy)
         try:
-            assert torch.equal(torch.compile(double_plus_one, backend="eager")(torch.ones(3)), torch.full((3,), 3.0))
+            assert torch.equal(_fresh_compiled(_double_plus_one)(torch.ones(3)), torch.full((3,), 3.0))
         finally:
             callback_handler.remove_start_callback(spy)
         assert bar.postfix == "success=1.0%"  # back once the compile ended
+        with compile_notice(bar):  # a second notice on the same bar adds nothing
+            assert len(callback_handler.start_callbacks) == len(before[0]) + 1
     assert during == [COMPILE_NOTICE]
     assert COMPILE_NOTICE in out.getvalue()
+    assert _callbacks() == before  # nothing left registered
     bar.close()
 
 
+@needs_callbacks
+def test_the_compile_notice_goes_when_the_block_raises_or_a_compile_fails():
+    bar = tqdm(total=10, file=io.StringIO(), mininterval=0)
+    bar.set_postfix(success="1.0%")
+    before = _callbacks()
+
+    def broken(x):
+        return x + undefined_name  # noqa: F821  (a NameError while dynamo traces)
+
+    try:
+        with compile_notice(bar):
+            try:
+                _fresh_compiled(broken)(torch.ones(3))
+            except NameError:
+                pass
+            assert bar.postfix == "success=1.0%"  # the failed compile took its notice back
+            raise KeyError("the loop stopped")
+    except KeyError:
+        pass
+    assert _callbacks() == before
+    with compile_notice(bar):  # and the bar takes a notice again
+        assert len(callback_handler.start_callbacks) == len(before[0]) + 1
+    bar.close()
+
+
+@needs_callbacks
 def test_a_disabled_progress_bar_gets_no_compile_notice():
     bar = tqdm(total=10, disable=True)
-    before = (list(callback_handler.start_callbacks), list(callback_handler.end_callbacks))
+    before = _callbacks()
     with compile_notice(bar):
-        assert (callback_handler.start_callbacks, callback_handler.end_callbacks) == before
+        assert _callbacks() == before

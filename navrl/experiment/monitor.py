@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 
 import torch
 from torchrl.record.loggers import TensorboardLogger
@@ -56,33 +56,41 @@ def compile_notice(bar) -> Iterator[None]:
     A run's first gradient steps compile the fused V-RACER step: about a minute on two cores when inductor's cache
     has no copy (the first run on a machine, or after the step's code changed), a few seconds when it has. Without
     a word the bar stands still at its last rate all that time, and a first run looks hung. Dynamo's compile start
-    and end callbacks carry the notice; a disabled bar (``--no-progress``) or a torch without them shows nothing.
+    and end callbacks carry the notice (dynamo calls them for the outermost compile only, and the end one also
+    when the compile fails). A disabled bar (``--no-progress``), a bar already inside a notice, or a torch without
+    the callbacks shows nothing more; a bar that cannot be written to never fails a compile.
     """
     try:
         from torch._dynamo.callback import callback_handler
     except ImportError:  # another torch: no notice, nothing else changes
         callback_handler = None
-    if bar.disable or callback_handler is None:
+    if bar.disable or callback_handler is None or getattr(bar, "_navrl_compile_notice", False):
         yield
         return
     saved: list[str] = []
 
     def start(_args=None) -> None:
-        saved.append(bar.postfix)
-        bar.set_postfix_str(COMPILE_NOTICE, refresh=True)
+        with suppress(Exception):  # the bar's stream closed, say: the compile goes on without the notice
+            saved.append(bar.postfix)
+            bar.set_postfix_str(COMPILE_NOTICE, refresh=True)
 
     def end(_args=None) -> None:
-        if saved:
-            bar.postfix = saved.pop()
-            bar.refresh()
+        with suppress(Exception):
+            if saved:
+                bar.postfix = saved.pop()
+                bar.refresh()
 
+    bar._navrl_compile_notice = True
     callback_handler.register_start_callback(start)
     callback_handler.register_end_callback(end)
     try:
         yield
     finally:
-        callback_handler.remove_start_callback(start)
-        callback_handler.remove_end_callback(end)
+        bar._navrl_compile_notice = False
+        for remove, callback in ((callback_handler.remove_start_callback, start),
+                                 (callback_handler.remove_end_callback, end)):
+            with suppress(ValueError):  # torch._dynamo.reset() inside the block already cleared the callbacks
+                remove(callback)
 
 
 class EpisodeRecord:

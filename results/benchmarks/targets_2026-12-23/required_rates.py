@@ -5,12 +5,13 @@
 A run of the default recipe does a fixed number of gradient steps for its 20,000 episodes (one per two
 transitions collected), and that number is set by the trajectory: how long seed 0's swimmers keep timing out.
 For each trajectory seed 0 has followed (each default run and its ``--stop-at-success 0.95`` rerun follow the
-same one), this prints the gradient steps of the 20,000 episodes and of the first >= 95 % evaluation (and
-when that evaluation came: in the default run, in the rerun that stopped there), the
-gradient steps a second each target needs (steps / 840 s and steps / 300 s, with nothing else in the run
-costing any time), and what was measured: the run's own rate and the fastest rate ever measured on this machine,
-a whole run's and the compiled graph's alone (no collector, no evaluation; the medians of committed benchmark
-logs).  The velocity seeds of the letter study (stacked runs, the same algorithm) give the spread of the total.
+same one), this prints the gradient steps of the 20,000 episodes and of the first >= 95 % evaluation (and when
+that evaluation came: in the default run, in the rerun that stopped there), the gradient steps a second each
+target needs at the least (steps / 840 s and steps / 300 s: nothing else in the run costing any time, and the
+process's start, ~10 s before training's clock, left out), and what was measured: the run's own rate (its wall
+is the summary's ``wall_seconds``) and the fastest rates ever measured on this machine, a whole run's and the
+compiled graph's alone (no collector, no evaluation; the medians of committed benchmark logs).  The velocity
+seeds of the letter study (stacked runs, the same algorithm) give the spread of the total.
 """
 
 from __future__ import annotations
@@ -26,13 +27,14 @@ TRAJECTORIES = {  # file tag: the code that made the runs
     "_fae7b69": "fae7b69 (V(s_T) on 16 rows, chosen by a sort)",
     "": "1c07ee3 = main (16 rows, chosen by a cumulative sum)",
 }
-GRAPH_LOGS = [  # benchmark logs of the fused graph alone at the default 2^16 memory: medians in steps/s
+GRAPH_LOGS = [  # benchmark logs of main's fused graph alone at the default 2^16 memory: medians in steps/s
     "results/benchmarks/ends_first_2026-12-23/probes_ends.log",
     "results/benchmarks/ends_first_2026-12-23/probes_inductor.log",
     "results/benchmarks/ends_2026-12-23/bench_fused_ends_65536.log",
-    "results/benchmarks/host_trim_2026-12-23/probes.log",
     "results/benchmarks/targets_2026-12-23/graph_alone_65536.log",
 ]
+#: how those logs name the default graph (not the sort, the every-row graph or another inductor option)
+DEFAULT_GRAPH = re.compile(r"^(cumsum \(ends_first\)|default|ends_per_step= 16:)\s+median\s+(\d+) steps/s")
 WALL_TARGET_S, TIME_TO_95_TARGET_S = 14 * 60, 5 * 60
 
 
@@ -41,20 +43,13 @@ def load(name: str) -> dict:
 
 
 def graph_medians() -> list[tuple[float, str]]:
-    """Every default-graph rate in the logs: ``median N steps/s`` lines, and ``best of 3 rounds N`` of the
-    compiled graph on two threads (the ninth session's probes.log)."""
+    """Every median rate of the default graph in `GRAPH_LOGS`, with its log."""
     out = []
     for rel in GRAPH_LOGS:
-        path = ROOT / rel
-        if not path.exists():
-            continue
-        for line in path.read_text().splitlines():
-            if "256" in line.split("median")[0] or "{" in line:  # the every-row graph, or another inductor option
-                continue
-            m = re.search(r"median\s+(\d+) steps/s", line) or re.search(r"compiled, 2 threads: best of 3 rounds (\d+)",
-                                                                        line)
+        for line in (ROOT / rel).read_text().splitlines():
+            m = DEFAULT_GRAPH.match(line.strip())
             if m:
-                out.append((float(m.group(1)), rel))
+                out.append((float(m.group(2)), rel))
     return out
 
 
