@@ -61,10 +61,10 @@ def graph(options: dict, ends_first=None):
     return torch.compile(copy, dynamic=False, options={**base, **options})
 
 
-def trainer(options: dict | None = None, ends_first=None, steps: int = 128):
-    """A burst of ``steps`` fused steps (and its trainer) with the graph of `graph`."""
+def trainer(options: dict | None = None, ends_first=None, steps: int = 128, memory: int = 2**16):
+    """A burst of ``steps`` fused steps (and its trainer) with the graph of `graph`, on a ``memory``-slot memory."""
     torch.manual_seed(0)
-    shape = argparse.Namespace(memory=2**16, batch=256, episode_steps=400, obs_dim=4, action_dim=2,
+    shape = argparse.Namespace(memory=memory, batch=256, episode_steps=400, obs_dim=4, action_dim=2,
                                activation="softsign")
     own = fs._own_compiled_graph
     fs._own_compiled_graph = lambda cpp_wrapper=True: graph(options or {}, ends_first)

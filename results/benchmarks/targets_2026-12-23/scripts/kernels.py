@@ -2,36 +2,23 @@
 
     python results/benchmarks/targets_2026-12-23/scripts/kernels.py [MEMORY]      # default 65536; logs: kernels_*.log
 
-The trainer is `../ends_first_2026-12-23/scripts/probes.py`'s (`bench_vracer_step.make_full_step`: a full synthetic
-memory of 400-step episodes, B = 256, four steps a graph, two threads), with ``MEMORY`` slots; 256 steps are
-profiled after 512 of warm-up, and the 45 largest self times are printed with their calls and time a call.
+The trainer is `../ends_first_2026-12-23/scripts/probes.py`'s `trainer` (`bench_vracer_step.make_full_step`: a
+full synthetic memory of 400-step episodes, B = 256, four steps a graph, two threads), with ``MEMORY`` slots;
+256 steps are profiled after 512 of warm-up, and the 45 largest self times are printed with their calls and time
+a call.
 """
 
-import argparse
 import sys
-import time
 from pathlib import Path
 
-import torch
 from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "ends_first_2026-12-23" / "scripts"))
 import probes  # noqa: E402
 
 memory = int(sys.argv[1]) if len(sys.argv) > 1 else 2**16
-torch.manual_seed(0)
-shape = argparse.Namespace(memory=memory, batch=256, episode_steps=400, obs_dim=4, action_dim=2,
-                           activation="softsign")
-own = probes.fs._own_compiled_graph
-probes.fs._own_compiled_graph = lambda cpp_wrapper=True: probes.graph(
-    {"cpp.enable_kernel_profile": True, "cpp.descriptive_names": "original_aten"})
-try:
-    burst = probes.make_full_step(shape, True, True, "fused", fused=True, steps_per_call=128)
-    t = time.perf_counter()
-    burst()
-    print("first", time.perf_counter() - t, flush=True)
-finally:
-    probes.fs._own_compiled_graph = own
+burst = probes.trainer({"cpp.enable_kernel_profile": True, "cpp.descriptive_names": "original_aten"},
+                       memory=memory)[0]
 for _ in range(3):
     burst()
 with profile(activities=[ProfilerActivity.CPU]) as prof:
