@@ -7,6 +7,7 @@
     python recipes/reproduce.py --resume                          # continue an interrupted study
     python recipes/reproduce.py --seeds 2; then --seeds 5 --resume  # a study a few seeds a sitting (see below)
     python recipes/reproduce.py --letter-vracer --out results/paper   # the letter's V-RACER values (lr, N, N_min, F)
+    python recipes/reproduce.py --smarties-2020 --task published --out results/smarties  # smarties' 2020 defaults
     python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.studies.ray_sweep)
 
 Training: the runs train in stacks with stacked parameters (`navrl.experiment.stacked_runs`, equal to separate
@@ -109,9 +110,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true", help="small budget, every figure, < 15 min on 2 cores")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
                    help="override VRACERConfig fields of every run, e.g. --set warmup_frames=4096 lr=3e-4")
-    p.add_argument("--letter-vracer", action="store_true",
-                   help="the letter's V-RACER values for every run (navrl.experiment.config.LETTER_VRACER: " +
-                        ", ".join(f"{k}={v:g}" for k, v in LETTER_VRACER.items()) + "); --set and --quick still win")
+    preset = p.add_mutually_exclusive_group()
+    preset.add_argument("--letter-vracer", action="store_true",
+                        help="the letter's V-RACER values for every run (navrl.experiment.config.LETTER_VRACER: " +
+                             ", ".join(f"{k}={v:g}" for k, v in LETTER_VRACER.items()) + "); --set and --quick still "
+                             "win")
+    preset.add_argument("--smarties-2020", action="store_true",
+                        help="smarties' V-RACER defaults of 2020 for every run, N from each swimmer's sensors "
+                             "(navrl.experiment.config.smarties_2020); --set and --quick still win")
     p.add_argument("--resume", action="store_true", help="continue the runs found in <out>/runs")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: stacked runs in --processes processes on this machine; ray: one train() per Ray task")

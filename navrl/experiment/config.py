@@ -2,7 +2,8 @@
 the letter's V-RACER values (`LETTER_VRACER`) and the command line.
 
 `parse_args` turns a config into a command line where each field is a flag; `--letter-vracer` switches the four
-V-RACER values the defaults changed back to the letter's.
+V-RACER values the defaults changed back to the letter's, `--smarties-2020` every V-RACER value to smarties'
+defaults of 2020 (`smarties_2020`).
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ from typing import ClassVar
 
 from envs.navigation import TASKS, NavigationConfig, task_preset
 
-__all__ = ["EVAL_SEED", "LETTER_VRACER", "RunConfig", "VRACERConfig", "parse_args", "task_of"]
+__all__ = ["EVAL_SEED", "LETTER_VRACER", "RunConfig", "VRACERConfig", "parse_args", "smarties_2020", "smarties_memory",
+           "task_of"]
 
 EVAL_SEED = 20_210_412  # distinct from every training seed; the same as recipes/evaluate.py
 
@@ -119,8 +121,26 @@ class VRACERConfig(RunConfig):
                                                        "(1 + A k)"})
     far_tolerance: float = field(default=0.1, metadata={"help": "D, target far-policy fraction"})
     anneal: float = field(default=5e-7, metadata={"help": "A, annealing of c_max and lr"})
+    anneal_clip: bool = field(default=True, metadata={"help": "anneal ReF-ER's trust region as c_max(k) = 1 + C / "
+                                                              "(1 + A k) (the paper); off: constant 1 + C (smarties "
+                                                              "2020)"})
     kl_direction: str = field(default="behavior_current", metadata={"help": "behavior_current (paper) or "
-                                                                           "current_behavior (smarties)"})
+                                                                           "current_behavior (smarties)",
+                                                                   "choices": ("behavior_current", "current_behavior")})
+    penalty: str = field(default="paper", metadata={"help": "how beta weighs the KL penalty: paper (1 - beta) or "
+                                                            "smarties (1 - beta) / beta", "choices": ("paper",
+                                                                                                       "smarties")})
+    initial_beta: float = field(default=1.0, metadata={"help": "ReF-ER's beta at the first gradient step (smarties: "
+                                                               "1e-4)"})
+    beta_rate: float = field(default=0.0, metadata={"help": "eta of beta's update (0: the learning rate, the paper; "
+                                                            "smarties: 0.1 B / N)"})
+    standardisation: str = field(default="rms", metadata={
+        "help": "rewards and states: rms (rewards x 1/RMS, exact every 1,000 steps; states moved at rate 1e-3) or "
+                "smarties (rewards centred and scaled, (r - mu)/sigma; both exact over the first full memory, then "
+                "moved every 1,000 steps at rate min(1, 10 lr_k))", "choices": ("rms", "smarties")})
+    timeouts: str = field(default="bootstrap", metadata={
+        "help": "a timed-out episode's last state: bootstrap V(s_T) (smarties' sendLastState) or terminal, value 0 "
+                "(sendTermState)", "choices": ("bootstrap", "terminal")})
     hidden: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer widths"})
     activation: str = field(default="softsign", metadata={"help": "softsign (paper era) or tanh"})
     init_std: float = field(default=math.sqrt(0.2), metadata={"help": "initial policy std"})
@@ -143,6 +163,31 @@ LETTER_VRACER = {"lr": 1e-4, "memory_size": 2**18, "frames_per_gradient_step": 1
          "warmup_frames": 2**15}
 
 
+def smarties_memory(obs_dim: int, action_dim: int = 1) -> int:
+    """smarties' default memory N = floor(2^14 sqrt(dim S + dim A)) (52b615d, `Settings/HyperParameters.h`
+    maxTotObsNum): 28,377 transitions for two observed numbers and one action, 36,635 for four."""
+    return int(2**14 * math.sqrt(obs_dim + action_dim))
+
+
+def smarties_2020(sensors: str, action_dim: int = 1) -> dict:
+    """smarties' V-RACER defaults as of 52b615d (2020-07-16), for a swimmer with sensor set `sensors`: what a run
+    of that year got for every value its settings file left out (the study's is not public; smarties' own
+    `settings/VRACER.json` sets only the learner and A = 5e-7).  `--smarties-2020`; docs/algorithm.md,
+    "smarties' 2020 defaults", gives the source line of each value and what still differs.
+
+    N and N_min = N follow from the observation's size (`smarties_memory`); C = sqrt(dim A / 2); beta's rate
+    0.1 B / N (smarties divides by max(N, stored steps), which exceeds N by less than an episode)."""
+    from envs.navigation.sensors import resolve_sensors
+
+    n = smarties_memory(sum(s.dim for s in resolve_sensors(sensors)), action_dim)
+    batch = 256
+    return {"lr": 1e-4, "memory_size": n, "warmup_frames": n, "frames_per_gradient_step": 1.0, "batch_size": batch,
+            "gamma": 0.995, "clip": math.sqrt(action_dim / 2.0), "far_tolerance": 0.1, "anneal": 5e-7,
+            "anneal_clip": False, "kl_direction": "current_behavior", "penalty": "smarties", "initial_beta": 1e-4,
+            "beta_rate": 0.1 * batch / n, "hidden": (128, 128), "activation": "softsign", "init_std": math.sqrt(0.2),
+            "standardisation": "smarties"}
+
+
 def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: str | None = None) -> RunConfig:
     """A command line with one flag per field of `defaults`' config class, defaulting to `defaults`.
 
@@ -152,9 +197,15 @@ def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: 
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     vracer = isinstance(defaults, VRACERConfig)
     if vracer:
-        p.add_argument("--letter-vracer", action="store_true",
-                       help="use the letter's V-RACER values: "
-                       + ", ".join(f"{k}={v:g}" for k, v in LETTER_VRACER.items()))
+        group = p.add_mutually_exclusive_group()
+        group.add_argument("--letter-vracer", action="store_true",
+                           help="use the letter's V-RACER values: "
+                           + ", ".join(f"{k}={v:g}" for k, v in LETTER_VRACER.items()))
+        group.add_argument("--smarties-2020", action="store_true",
+                           help="use smarties' V-RACER defaults of 2020 (52b615d) for the sensor set: N = N_min = "
+                                "2^14 sqrt(dim S + dim A), C = 0.71 constant, lr 1e-4, F 1, beta from 1e-4 with "
+                                "the (1 - beta)/beta penalty, D_KL(pi || mu), centred rewards (see "
+                                "navrl.experiment.config.smarties_2020)")
     for f in dataclasses.fields(defaults):
         flag = "--" + f.name.replace("_", "-")
         value = getattr(defaults, f.name)
@@ -167,8 +218,10 @@ def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: 
             p.add_argument(flag, type=type(value), default=value, help=f.metadata["help"],
                            choices=f.metadata.get("choices"))
     args = p.parse_args(argv)
-    if vracer and args.letter_vracer:
-        p.set_defaults(**LETTER_VRACER)
+    if vracer and (args.letter_vracer or args.smarties_2020):
+        preset = LETTER_VRACER if args.letter_vracer else smarties_2020(args.sensors)
+        p.set_defaults(**{k: (list(v) if isinstance(v, tuple) else v) for k, v in preset.items()})
         args = p.parse_args(argv)
-    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items() if k != "letter_vracer"}
+    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items()
+              if k not in ("letter_vracer", "smarties_2020")}
     return dataclasses.replace(defaults, **values)

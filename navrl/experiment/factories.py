@@ -44,14 +44,17 @@ def make_network(cfg: VRACERConfig, device: str | None = None) -> ActorCritic:
 
 def make_buffer(cfg: VRACERConfig, task: NavigationConfig, value_network, obs_normalizer: ObservationNormalizer,
                 compile: bool | None = None, storage_cls=EpisodeStorage) -> ReFERReplayBuffer:
-    """The run's ReF-ER memory: N = memory_size steps, B, gamma, ReF-ER's C, A, D and eta = lr, episodes of at
-    most the task's ``max_steps``; sampling seeded by ``cfg.seed``.  ``storage_cls``: e.g. a region of a stacked
-    runs' arena (`navrl.vracer.arena`)."""
+    """The run's ReF-ER memory: N = memory_size steps, B, gamma, ReF-ER's C, A (0 for c_max with ``anneal_clip``
+    off), D, the initial beta and its rate (``beta_rate``, 0: eta = lr), the standardisation of rewards and states,
+    the time-limit rule, episodes of at most the task's ``max_steps``; sampling seeded by ``cfg.seed``.
+    ``storage_cls``: e.g. a region of a stacked runs' arena (`navrl.vracer.arena`)."""
     return ReFERReplayBuffer(
         capacity=cfg.memory_size, batch_size=cfg.batch_size, max_episode_steps=task.max_steps, gamma=cfg.gamma,
-        clip=cfg.clip, anneal=cfg.anneal, tolerance=cfg.far_tolerance, eta=cfg.lr, value_network=value_network,
-        obs_normalizer=obs_normalizer, seed=cfg.seed, compile=cfg.compile if compile is None else compile,
-        storage_cls=storage_cls,
+        clip=cfg.clip, anneal=cfg.anneal if cfg.anneal_clip else 0.0, tolerance=cfg.far_tolerance,
+        eta=cfg.beta_rate or cfg.lr, beta=cfg.initial_beta, value_network=value_network,
+        obs_normalizer=obs_normalizer, standardisation=cfg.standardisation, lr=cfg.lr, lr_anneal=cfg.anneal,
+        bootstrap_timeouts=cfg.timeouts == "bootstrap", seed=cfg.seed,
+        compile=cfg.compile if compile is None else compile, storage_cls=storage_cls,
     )
 
 
@@ -60,7 +63,7 @@ def make_learner(cfg: VRACERConfig, task: NavigationConfig) -> tuple[ActorCritic
     ``cfg.compile`` on the CPU, each step is one compiled graph (`navrl.vracer.fused_step`)."""
     ac = make_network(cfg)
     buffer = make_buffer(cfg, task, ac.value, ac.net.normalizer)
-    loss = VRACERLoss(ac.module, kl_direction=cfg.kl_direction, compile=cfg.compile)
+    loss = VRACERLoss(ac.module, kl_direction=cfg.kl_direction, penalty=cfg.penalty, compile=cfg.compile)
     optimizer = torch.optim.Adam(ac.net.parameters(), lr=cfg.lr, fused=True)
     trainer = VRACERTrainer(buffer, loss, optimizer, frames_per_gradient_step=cfg.frames_per_gradient_step,
                             warmup_frames=cfg.warmup_frames, lr_anneal=cfg.anneal, on_nonfinite=cfg.on_nonfinite,

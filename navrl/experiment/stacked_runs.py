@@ -173,7 +173,7 @@ class StackedVRACERGroup:
             self.streams.append(RunRNG(torch.get_rng_state()))
         torch.set_rng_state(self._outer_rng)
         # the one loss over the stacked parameters, each run's memory (in the arena) and acting views
-        self.loss = VRACERLoss(nets, kl_direction=cfg0.kl_direction, compile=cfg0.compile)
+        self.loss = VRACERLoss(nets, kl_direction=cfg0.kl_direction, penalty=cfg0.penalty, compile=cfg0.compile)
         self.stack = stack = self.loss.stack
         self.arena = arena = MemoryArena(len(configs), compile=cfg0.compile)
         self.members: list[StackedRunLearner] = []

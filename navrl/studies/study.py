@@ -23,7 +23,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from envs.navigation import NavigationConfig, NavigationEnv, task_name, task_record
-from navrl.experiment.config import EVAL_SEED, VRACERConfig
+from navrl.experiment.config import EVAL_SEED, VRACERConfig, smarties_2020
 from navrl.experiment.evaluation import EXIT_SIDES, EvaluationResult, evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, is_restored, load_policy, restore_run_outputs, run_evaluations, run_record
 from navrl.experiment.monitor import ResumableTensorboardLogger
@@ -65,10 +65,14 @@ def parse_overrides(items: list[str]) -> dict:
 
 
 def study_configs(args: argparse.Namespace) -> dict[str, list[VRACERConfig]]:
-    """One config per (swimmer, seed): `VRACERConfig()` defaults, the study's budget, collection in-process."""
+    """One config per (swimmer, seed): `VRACERConfig()` defaults (or smarties' 2020 defaults for that swimmer's
+    sensors, ``args.smarties_2020``) with ``args.overrides``, the study's budget, collection in-process."""
     runs_dir = args.out / "runs"
-    base = dataclasses.replace(VRACERConfig(), task=args.task, **args.overrides)
-    return {s: [dataclasses.replace(base, sensors=s, seed=args.first_seed + i, episodes=args.episodes, workers=0,
+    preset = getattr(args, "smarties_2020", False)  # values that follow from the sensor set: per swimmer
+    bases = {s: dataclasses.replace(VRACERConfig(), task=args.task,
+                                    **{**(smarties_2020(s) if preset else {}), **args.overrides})
+             for s in args.swimmers}
+    return {s: [dataclasses.replace(bases[s], sensors=s, seed=args.first_seed + i, episodes=args.episodes, workers=0,
                                     out_dir=str(runs_dir), name="", resume=args.resume, threads=args.threads,
                                     progress=not args.no_progress)
                 for i in range(args.seeds)]

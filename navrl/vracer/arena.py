@@ -4,7 +4,7 @@ Why: a gradient step touches every run's memory twice (gather the minibatch and 
 new ``rho``/``V`` and refresh the coefficients before the sampled steps).  As a Python loop over ``K`` memories
 those ~25 small ops per run cost about as much as the stacked network step itself.  Here each run keeps an
 ordinary :class:`~navrl.vracer.episode_storage.EpisodeStorage` (its own ring, FIFO eviction, episode bookkeeping,
-reward scale, ``c_max``, far count, full recomputes: all unchanged code), but the tensors behind it are slice ``k``
+reward shift and scale, ``c_max``, far count, full recomputes: all unchanged code), but the tensors behind it are slice ``k``
 of arena tensors, so the storage's own two per-step kernels
 (:func:`~navrl.vracer.episode_storage.gather_minibatch`, :func:`~navrl.vracer.episode_storage.update_replayed_slots`)
 run once over all runs, with per-run row offsets.
@@ -79,7 +79,7 @@ class MemoryArena:
         return update(
             self.flat("_replay"), self.flat("_rows"), self.flat("_row_flags"), self.flat("table"), slots, rho, value,
             target, self.tensors["c_max"].index_select(0, per_slot),
-            self.tensors["reward_scale"].index_select(0, per_slot), storage.gamma, rec.offsets, storage.reward_col,
+            self.tensors["reward_affine"].index_select(0, per_slot), storage.gamma, rec.offsets, storage.reward_col,
             rec.sink, rec.layout, storage.size, runs, *bases,
         )
 
@@ -90,7 +90,7 @@ class ArenaEpisodeStorage(EpisodeStorage):
     def __init__(self, capacity: int, *, arena: MemoryArena, run: int, **kwargs):
         super().__init__(capacity, **kwargs)
         self.arena, self.run = arena, int(run)
-        self._reward_scale_t = arena.region(self.run, "reward_scale", self._reward_scale_t)
+        self._reward_affine_t = arena.region(self.run, "reward_affine", self._reward_affine_t)
         self._c_max_t = arena.region(self.run, "c_max", self._c_max_t)
         self.recurrence.bind_(arena.region(self.run, "table", self.recurrence.table))
 

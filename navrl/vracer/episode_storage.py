@@ -16,6 +16,7 @@ hot path.  Episodes are appended whole and evicted oldest-first (FIFO by episode
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -27,10 +28,22 @@ from torchrl.data.replay_buffers.storages import Storage
 
 from navrl.vracer.retrace import BlockedLinearRecurrence, query_blocked, refresh_blocks_
 
-__all__ = ["Episode", "EpisodeStorage", "gather_minibatch", "leaf_coefficients", "update_replayed_slots"]
+__all__ = ["Episode", "EpisodeStorage", "gather_minibatch", "leaf_coefficients", "learner_reward",
+           "update_replayed_slots"]
 
 _FIRST, _LAST, _TRUNCATED = 1, 2, 4
 _RHO, _VALUE, _TARGET = 0, 1, 2
+
+
+def learner_reward(reward: Tensor, affine: Tensor) -> Tensor:
+    """The reward as the learner sees it, ``(r - shift) * scale`` with ``affine = [..., (shift, scale)]``: the one
+    definition every place a reward enters a Retrace coefficient uses (the replay update, the leaves, the full
+    pass; so the eager, fused and stacked steps alike).
+
+    ``shift`` is 0 unless the memory centres rewards (smarties' standardisation, `ReFERReplayBuffer`'s
+    ``reward_standardisation="smarties"``); ``r - 0`` is exactly ``r``, so the default is ``r * scale`` bit for bit.
+    ``affine`` is ``[2]`` for one memory or ``[n, 2]`` per slot (stacked memories)."""
+    return (reward - affine[..., 0]) * affine[..., 1]
 
 
 def gather_minibatch(
@@ -56,7 +69,7 @@ def update_replayed_slots(
     value: Tensor,
     target: Tensor,
     c_max: Tensor,
-    reward_scale: Tensor,
+    reward_affine: Tensor,
     gamma: float,
     offsets: Tensor,
     reward_col: int,
@@ -70,8 +83,8 @@ def update_replayed_slots(
 ) -> tuple[Tensor, Tensor]:
     """Post-step update of distinct sampled slots (one compilable graph, all writes in place).
 
-    ``c_max`` is ``[c_max, 1 / c_max]`` (``[n, 2]`` per slot for stacked memories), ``reward_scale`` a scalar (or
-    ``[n]``).  Stores ``rho``/``V``/target, returns the change of the far-policy count (``[runs]``: the ``n``
+    ``c_max`` is ``[c_max, 1 / c_max]`` (``[n, 2]`` per slot for stacked memories), ``reward_affine`` the
+    ``(shift, scale)`` of :func:`learner_reward` (``[2]``, or ``[n, 2]``).  Stores ``rho``/``V``/target, returns the change of the far-policy count (``[runs]``: the ``n``
     slots are ``runs`` memories' minibatches, run-major) and the mask of sampled steps that end a truncated
     episode; rewrites the Retrace coefficients of the preceding steps,
     ``Q_{t-1} = r_t + gamma (1 - rho_bar_t) V_t + gamma rho_bar_t Q_t``, and refreshes their block summaries
@@ -98,7 +111,7 @@ def update_replayed_slots(
     previous = torch.remainder(index - 1, size)
     rho_bar = rho.clamp(max=1.0)
     prev_rows = previous if row_base is None else previous + row_base
-    a = torch.addcmul(rows[prev_rows, reward_col] * reward_scale, 1.0 - rho_bar, value, value=gamma)
+    a = torch.addcmul(learner_reward(rows[prev_rows, reward_col], reward_affine), 1.0 - rho_bar, value, value=gamma)
     b = gamma * rho_bar
     slots = torch.where((flags & _FIRST) != 0, sink, previous)
     table_slots = slots if table_base is None else slots + table_base
@@ -112,7 +125,7 @@ def update_replayed_slots(
 
 
 def leaf_coefficients(slots: Tensor, rows: Tensor, replay: Tensor, row_flags: Tensor, row_episode: Tensor,
-                      final_value: Tensor, reward_col: int, reward_scale: float | Tensor, gamma: float, size: int
+                      final_value: Tensor, reward_col: int, reward_affine: Tensor, gamma: float, size: int
                       ) -> tuple[Tensor, Tensor]:
     """The Retrace coefficients ``(a, b)`` of ``Q_t = a_t + b_t Q_{t+1}`` at ring ``slots`` from the stored fields:
     ``a = r + gamma (1 - rho_bar') V'``, ``b = gamma rho_bar'`` from the next step's ``rho``/``V``, and at an
@@ -120,7 +133,7 @@ def leaf_coefficients(slots: Tensor, rows: Tensor, replay: Tensor, row_flags: Te
     flags = row_flags[slots]
     last = (flags & _LAST) != 0
     truncated = (flags & _TRUNCATED) != 0
-    reward = rows[slots, reward_col] * reward_scale
+    reward = learner_reward(rows[slots, reward_col], reward_affine)
     nxt = torch.remainder(slots + 1, size)
     rho_bar = replay[nxt, _RHO].clamp(max=1.0)
     value = replay[nxt, _VALUE]
@@ -176,7 +189,8 @@ class EpisodeStorage(Storage):
         super().__init__(max_size=size)
         self.size = size
         self.gamma = float(gamma)
-        self._reward_scale_t = torch.tensor(1.0)
+        self._reward_affine_t = torch.tensor([0.0, 1.0])  # (shift, scale) of the rewards: `learner_reward`
+        self.bootstrap_timeouts = True  # False: a timed-out episode is stored as terminated (V(s_T) = 0)
         self._c_max_t = torch.tensor([math.inf, 0.0])  # (c_max, 1 / c_max) for the far-policy count
         # the sampler's slots are always in range, so the compiled gather may skip inductor's per-element bound
         # checks (~30 % of its time); storage.get(index) with user indices keeps the checked eager path
@@ -198,12 +212,22 @@ class EpisodeStorage(Storage):
 
     @property
     def reward_scale(self) -> float:
-        """Rewards enter the targets multiplied by this (1 / RMS of the stored rewards once training starts)."""
-        return float(self._reward_scale_t)
+        """Rewards enter the targets as ``(r - reward_shift) * reward_scale`` (`learner_reward`); the buffer sets
+        both once training starts (1 / RMS and 0 by default)."""
+        return float(self._reward_affine_t[1])
 
     @reward_scale.setter
     def reward_scale(self, value: float) -> None:
-        self._reward_scale_t.fill_(value)
+        self._reward_affine_t[1] = value
+
+    @property
+    def reward_shift(self) -> float:
+        """What is subtracted from every reward before scaling (0 unless rewards are centred)."""
+        return float(self._reward_affine_t[0])
+
+    @reward_shift.setter
+    def reward_shift(self, value: float) -> None:
+        self._reward_affine_t[0] = value
 
     @property
     def c_max(self) -> float:
@@ -336,6 +360,8 @@ class EpisodeStorage(Storage):
             return torch.zeros(0, dtype=torch.int64)
         if not self._allocated:
             raise RuntimeError("allocate() the storage before adding episodes")
+        if not self.bootstrap_timeouts:  # the time limit as a terminal state: V(s_T) = 0, nothing to refresh
+            episodes = [dataclasses.replace(ep, truncated=False) for ep in episodes]
         final_values = self._final_values_for(episodes)
         written = []
         for ep, final_value in zip(episodes, final_values, strict=True):
@@ -408,7 +434,7 @@ class EpisodeStorage(Storage):
     def _leaves(self, slots: Tensor) -> tuple[Tensor, Tensor]:
         """Coefficients ``(a, b)`` of ``Q_t = a_t + b_t Q_{t+1}`` at ``slots`` from the stored fields."""
         return leaf_coefficients(slots, self._rows, self._replay, self._row_flags, self._row_episode,
-                                 self._ep_final_value, self._reward_col, self.reward_scale, self.gamma, self.size)
+                                 self._ep_final_value, self._reward_col, self._reward_affine_t, self.gamma, self.size)
 
     def final_value_inputs(self) -> tuple[Tensor, Tensor, Tensor]:
         """What refreshing ``V(s_T)`` of sampled truncated ends reads and writes: ``(row_episode, final_obs,
@@ -456,7 +482,7 @@ class EpisodeStorage(Storage):
         (`navrl.vracer.fused_step`), which then hands the kernel's outputs to :meth:`replay_written`."""
         rec = self.recurrence
         return ((self._replay, self._rows, self._row_flags, rec.table),
-                (self._c_max_t, self._reward_scale_t, self.gamma, rec.offsets, self._reward_col, rec.sink, rec.layout,
+                (self._c_max_t, self._reward_affine_t, self.gamma, rec.offsets, self._reward_col, rec.sink, rec.layout,
                  self.size))
 
     def replay_written(self, index: Tensor, far_delta: Tensor, truncated: Tensor) -> Tensor:
@@ -484,7 +510,7 @@ class EpisodeStorage(Storage):
         """Coefficients of every ring slot at once (stale slots get harmless finite values): shifts, no gathers."""
         flags = self._row_flags
         last = (flags & _LAST) != 0
-        reward = self._rows[:, self._reward_col] * self.reward_scale
+        reward = learner_reward(self._rows[:, self._reward_col], self._reward_affine_t)
         rho_bar = torch.roll(self._replay[:, _RHO], -1).clamp(max=1.0)
         value = torch.roll(self._replay[:, _VALUE], -1)
         final = torch.where((flags & _TRUNCATED) != 0, self._ep_final_value[self._row_episode], 0.0)
@@ -514,6 +540,17 @@ class EpisodeStorage(Storage):
             return 1.0
         total = sum(float(self._rows[r, self._reward_col].double().square().sum()) for r in self._live_ranges())
         return math.sqrt(total / self._count)
+
+    def reward_moments(self) -> tuple[float, float]:
+        """``(E[r], E[r^2])`` of the stored rewards, one per stored transition, accumulated in float64."""
+        if not self._count:
+            return 0.0, 1.0
+        first = second = 0.0
+        for r in self._live_ranges():
+            reward = self._rows[r, self._reward_col].double()
+            first += float(reward.sum())
+            second += float(reward.square().sum())
+        return first / self._count, second / self._count
 
     def observation_moments(self) -> tuple[Tensor, Tensor]:
         """Mean and std of the stored observations (flattened), accumulated in float64."""
@@ -547,7 +584,8 @@ class EpisodeStorage(Storage):
     # -- checkpointing ---------------------------------------------------------------------------------------
     _TENSORS = ("_rows", "_replay", "_row_episode", "_row_flags", "_ep_start", "_ep_length", "_ep_truncated",
                 "_ep_final_obs", "_ep_final_value")
-    _SCALARS = ("_head", "_count", "_ep_head", "_ep_count", "_episodes_added", "_far_count", "reward_scale", "c_max")
+    _SCALARS = ("_head", "_count", "_ep_head", "_ep_count", "_episodes_added", "_far_count", "reward_scale", "c_max",
+                "reward_shift")
 
     def state_dict(self) -> dict:
         state = {"allocated": self._allocated, "size": self.size, "capacity": self.capacity}
@@ -569,5 +607,7 @@ class EpisodeStorage(Storage):
                 getattr(self, name).copy_(state[name])
             self.recurrence.load_state_dict(state["recurrence"])
         for name in self._SCALARS:
+            if name == "reward_shift" and name not in state:  # a checkpoint from before rewards could be centred
+                continue
             setattr(self, name, state[name])
         self._bump_mutation_revision()

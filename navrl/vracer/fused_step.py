@@ -76,7 +76,8 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
                       slots: Tensor, schedule: Tensor, hyper: Tensor, memory: tuple[Tensor, ...],
                       final: tuple[Tensor, ...] | None, follow: Tensor, identity: int, settings: tuple,
                       columns: tuple[tuple[int, int], ...], obs_shape: tuple[int, ...], kl_direction: str,
-                      betas: tuple[float, float], eps: float, ends: int) -> tuple[Tensor, Tensor, Tensor]:
+                      betas: tuple[float, float], eps: float, ends: int, penalty: str = "paper"
+                      ) -> tuple[Tensor, Tensor, Tensor]:
     """``k = len(slots)`` V-RACER + ReF-ER gradient steps, each the eager step's sequence: the body
     :class:`FusedVRACERStep` compiles (one graph for ``k`` steps).
 
@@ -99,7 +100,7 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
     the schedule after them ``[k, beta, far_count]`` and each step's scalars ``[k, 10]``
     (`FusedVRACERStep.OUT_KEYS`)."""
     replay, rows, row_flags, table = memory
-    c_max_t, reward_scale, gamma, offsets, reward_col, sink, layout, size = settings
+    c_max_t, reward_affine, gamma, offsets, reward_col, sink, layout, size = settings
     lr0, lr_anneal, clip, anneal, tolerance, eta = hyper.unbind()
     k, beta, far_count, stored = schedule.unbind()
     apply = torch.ones((), dtype=torch.bool)
@@ -120,7 +121,7 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
         def total(p: dict[str, Tensor], observation=observation, action=action, loc=loc, scale=scale,
                   targets=targets, beta_f=beta_f, c_max_f=c_max_f) -> tuple[Tensor, tuple[Tensor, ...]]:
             values = vracer_core(forward, p, buffers, observation, action, loc, scale, targets, beta_f, c_max_f,
-                                 kl_direction)
+                                 kl_direction, penalty)
             return values[0] + values[1] + values[2], values
 
         grads, (loss, values) = grad_and_value(total, has_aux=True)(params)
@@ -141,7 +142,7 @@ def fused_steps_graph(net: torch.nn.Module, params: dict[str, Tensor], buffers: 
             final_value.index_put_((episodes,), torch.where(valid, v_final.to(final_value.dtype), 0.0),
                                    accumulate=True)
             a, b = leaf_coefficients(end_slots, rows, replay, row_flags, row_episode, final_value, reward_col,
-                                     reward_scale, gamma, size)
+                                     reward_affine, gamma, size)
             table.index_put_((end_slots,), torch.where(valid.unsqueeze(-1), torch.stack([a, b], -1),
                                                        table[end_slots]))
             # the ends' blocks; the other rows refresh the scratch block, whose summary nothing reads
@@ -285,7 +286,8 @@ class FusedVRACERStep:
         c = storage.columns
         constants = (storage.recurrence.identity, tuple(c[k] for k in ("observation", "action", "loc", "scale")),
                      storage.obs_shape, self.loss.kl_direction, tuple(group["betas"]), float(group["eps"]),
-                     storage.value_fn is not None, tuple(x for x in settings if not isinstance(x, Tensor)))
+                     storage.value_fn is not None, tuple(x for x in settings if not isinstance(x, Tensor)),
+                     self.loss.penalty)
         if self._constants is None:
             self._constants = constants
         elif constants != self._constants:
@@ -325,7 +327,7 @@ class FusedVRACERStep:
         applied, after, scalars = self._graph(ends)(
             self.net, self._params, self._buffers(), m, v, t, slots, state, hyper, memory,
             storage.final_value_inputs() if refresh else None, storage.recurrence.follow, identity, settings,
-            columns, obs_shape, kl_direction, betas, eps, ends)
+            columns, obs_shape, kl_direction, betas, eps, ends, self.loss.penalty)
         applied = int(applied)
         last = min(applied, k - 1)  # the last applied step, or the one that failed
         out = dict(zip(self.OUT_KEYS, scalars[last].unbind(), strict=True))

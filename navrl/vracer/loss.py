@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from torchrl.objectives import LossModule
 
 from navrl.vracer.keys import SampleKeys
-from navrl.vracer.refer import vracer_terms
+from navrl.vracer.refer import PENALTIES, vracer_terms
 from navrl.vracer.stacked_net import StackedActorCritic
 
 __all__ = ["CORE_KEYS", "VRACERLoss", "vracer_core"]
@@ -46,6 +46,7 @@ def vracer_core(
     beta: Tensor,
     c_max: Tensor,
     kl_direction: str,
+    penalty: str = "paper",
 ) -> tuple[Tensor, ...]:
     """Network forward + the V-RACER surrogate, averaged over the minibatch (the last batch dim).
 
@@ -57,7 +58,7 @@ def vracer_core(
     loc, scale, value = forward(observation) if params is None else forward(params, buffers, observation)
     value = value.squeeze(-1)
     t = vracer_terms(value, loc, scale, action, behavior_loc, behavior_scale, retrace_target, beta, c_max,
-                     kl_direction)
+                     kl_direction, penalty)
     return (
         t["policy"].mean(-1),
         t["value"].mean(-1),
@@ -89,6 +90,8 @@ class VRACERLoss(LossModule):
             ``StackedActorCritic``): stacked runs, evaluated ``[A, B]`` at a time (``forward(td, runs=...)``).
         kl_direction: ``"behavior_current"`` (paper, ``D_KL(mu || pi)``, default) or ``"current_behavior"``
             (smarties, ``D_KL(pi || mu)``).
+        penalty: how ``beta`` weighs the KL term: ``"paper"`` ``(1 - beta)`` (default) or ``"smarties"``
+            ``(1 - beta) / beta`` (`navrl.vracer.refer.vracer_terms`).
         compile: compile network forward + surrogate with ``torch.compile`` (fewer, fused ops).  Stacked: the
             first compiled call is an all-runs step, so that its static graph serves the common case; a later
             call with fewer runs compiles once more, dynamic in the number of runs.
@@ -104,11 +107,14 @@ class VRACERLoss(LossModule):
                  "value_error", "policy_scale")
 
     def __init__(self, actor_critic: TensorDictModuleBase | nn.Module | Sequence | StackedActorCritic, *,
-                 kl_direction: str = "behavior_current", compile: bool = False):
+                 kl_direction: str = "behavior_current", penalty: str = "paper", compile: bool = False):
         super().__init__()
         if kl_direction not in ("behavior_current", "current_behavior"):
             raise ValueError(f"unknown kl_direction {kl_direction!r}")
+        if penalty not in PENALTIES:
+            raise ValueError(f"unknown penalty {penalty!r}: choose one of {PENALTIES}")
         self.kl_direction = kl_direction
+        self.penalty = penalty
         if isinstance(actor_critic, Sequence):
             actor_critic = StackedActorCritic([_network(m) for m in actor_critic])
         if isinstance(actor_critic, StackedActorCritic):
@@ -152,7 +158,7 @@ class VRACERLoss(LossModule):
             params, buffers = self.stack.select(runs)
             self._all_runs_seen |= runs is None
         core = self._compiled if self._compiled is not None and self._all_runs_seen else self._eager
-        values = core(forward, params, buffers, *inputs, self.kl_direction)
+        values = core(forward, params, buffers, *inputs, self.kl_direction, self.penalty)
         tensordict.set(k.importance_weight, values[3])
         tensordict.set(k.state_value, values[4])
         out = {key: value for key, value in zip(CORE_KEYS, values, strict=True) if key not in _PER_SAMPLE}

@@ -14,6 +14,7 @@ from torch import Tensor
 
 __all__ = [
     "LOG_RHO_CLIP",
+    "PENALTIES",
     "ReFERSchedule",
     "annealed",
     "c_max_schedule",
@@ -26,6 +27,9 @@ __all__ = [
 ]
 
 LOG_RHO_CLIP = 7.0  # log rho is clipped to [-7, 7] (spec: "computed in log space")
+#: how ``beta`` weighs the trust-region term: ``(1 - beta)`` (the ReF-ER paper) or ``(1 - beta) / beta`` (smarties
+#: from 2020-03-06, f04c4e8 on: ``Utils/FunctionUtilities.h`` penalizeReFER)
+PENALTIES = ("paper", "smarties")
 
 
 def annealed(value: float, step: int | Tensor, anneal: float) -> float | Tensor:
@@ -97,6 +101,7 @@ def vracer_terms(
     beta: Tensor,
     c_max: Tensor,
     kl_direction: str = "behavior_current",
+    penalty: str = "paper",
 ) -> dict[str, Tensor]:
     """Per-sample V-RACER surrogate terms whose autograd gradients are the spec's per-sample rules.
 
@@ -106,6 +111,10 @@ def vracer_terms(
     * ``policy = -beta * near * rho * A * log pi``        -> ascent ``beta rho A grad log pi``
     * ``value  = 0.5 * beta * near * rho_bar * (Q_ret - V)^2``  -> ascent ``beta rho_bar A grad V``
     * ``kl     = (1 - beta) * D_KL``                     -> descent on the trust-region penalty, always on
+
+    ``penalty="smarties"`` weighs the penalty ``(1 - beta) / beta`` instead (smarties 2020: the RL gradient and the
+    penalty's are combined as ``beta g + (1 - beta) / beta g_KL``), which with its initial ``beta = 1e-4`` starts at
+    1e4 and grows without bound as ``beta`` falls while the memory is too far off-policy.
 
     ``kl_direction``: ``"behavior_current"`` is the paper's ``D_KL(mu || pi)``, ``"current_behavior"`` the
     smarties one ``D_KL(pi || mu)``.  Shapes: values/targets ``[...]``, Gaussians ``[..., action_dim]``,
@@ -124,10 +133,16 @@ def vracer_terms(
         kl = gaussian_kl(loc, scale, behavior_loc, behavior_scale)
     else:
         raise ValueError(f"kl_direction must be 'behavior_current' or 'current_behavior', got {kl_direction!r}")
+    if penalty == "paper":
+        kl_weight = 1.0 - beta
+    elif penalty == "smarties":
+        kl_weight = (1.0 - beta) / beta
+    else:
+        raise ValueError(f"penalty must be one of {PENALTIES}, got {penalty!r}")
     return {
         "policy": -(weight * rho * advantage) * log_pi,
         "value": 0.5 * weight * rho.clamp(max=1.0) * error * error,
-        "kl": (1.0 - beta) * kl,
+        "kl": kl_weight * kl,
         "divergence": kl.detach(),
         "importance_weight": rho,
         "near": near,

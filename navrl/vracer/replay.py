@@ -24,10 +24,11 @@ from torchrl.data.replay_buffers import Sampler, Writer
 from navrl.vracer.episode_storage import Episode, EpisodeStorage
 from navrl.vracer.keys import ReFERKeys
 from navrl.vracer.networks import ObservationNormalizer
-from navrl.vracer.refer import ReFERSchedule
+from navrl.vracer.refer import ReFERSchedule, annealed
 
-__all__ = ["DistinctUniformSampler", "EpisodeWriter", "ReFERKeys", "ReFERReplayBuffer", "complete_distinct",
-           "sample_distinct", "sample_distinct_rows", "without_episodes_in_flight"]
+__all__ = ["STANDARDISATIONS", "DistinctUniformSampler", "EpisodeWriter", "ReFERKeys", "ReFERReplayBuffer",
+           "complete_distinct", "sample_distinct", "sample_distinct_rows", "smarties_moments_update",
+           "without_episodes_in_flight"]
 
 
 def _identity(data):
@@ -228,6 +229,25 @@ class EpisodeWriter(Writer):
         raise NotImplementedError("checkpoint ReFERReplayBuffer with state_dict() / torch.save")
 
 
+#: the reward and state standardisations a memory offers (see `ReFERReplayBuffer`)
+STANDARDISATIONS = ("rms", "smarties")
+
+
+def smarties_moments_update(mean: float, std: float, data_mean: float, data_second: float, rate: float
+                            ) -> tuple[float, float]:
+    """smarties' running standardisation (52b615d, `ReplayMemory/MemoryProcessing.cpp` updateRewardsStats): with
+    ``d = x - mean`` over the memory (``E[x]``, ``E[x^2]`` given) and rate ``w``,
+
+        mean' = mean + w E[d];   var = E[d^2] - E[d]^2 (2w - w^2);   std' = std + w (sqrt(var) - std)
+
+    so ``w = 1`` gives the memory's exact mean and (centred) std.  The variance is floored at float32's eps, as
+    smarties floors it.  Returns ``(mean', std')``."""
+    first = data_mean - mean
+    second = data_second - 2.0 * mean * data_mean + mean * mean
+    var = max(second - first * first * (2.0 * rate - rate * rate), float(torch.finfo(torch.float32).eps))
+    return mean + rate * first, std + rate * (math.sqrt(var) - std)
+
+
 def without_episodes_in_flight(buffer_state: dict) -> dict:
     """A :class:`ReFERReplayBuffer` state (``state_dict()``) with the writer's staging area emptied.
 
@@ -262,6 +282,15 @@ class ReFERReplayBuffer(ReplayBuffer):
         value_network: module writing ``"state_value"`` from ``"observation"``, used (without grad) for
             ``V(s_T)`` of truncated episodes.  obs_normalizer: the policy's :class:`ObservationNormalizer`.
         obs_norm_weight: weight of each periodic normaliser update (1 for the first, at the start of training).
+        standardisation: how rewards and states are standardised (`STANDARDISATIONS`).  ``"rms"`` (default):
+            rewards scaled by ``1 / RMS``, recomputed exactly at every full pass (smarties before 2020-03-06), the
+            normaliser moved by ``obs_norm_weight``.  ``"smarties"``: rewards centred and scaled, ``(r - mu) /
+            sigma``, with ``mu``, ``sigma`` exact over the memory when training starts, then moved at every full
+            pass at rate ``min(1, 10 lr_k)``, ``lr_k = lr / (1 + lr_anneal k)``, and the normaliser at the same
+            rate (smarties 52b615d, `ReplayMemory/MemoryProcessing.cpp` updateRewardsStats).
+        lr, lr_anneal: the learning rate and its annealing, for the rate of ``"smarties"`` standardisation.
+        bootstrap_timeouts: a timed-out episode bootstraps ``V(s_T)`` (default: smarties' ``sendLastState``);
+            False: it is stored as terminated, ``V(s_T) = 0`` (``sendTermState``).
         seed: seeds the buffer's own ``torch.Generator`` (sampling).
         compile: ``torch.compile`` the two per-step kernels (minibatch gather + targets, post-step update).
         storage_cls: the :class:`EpisodeStorage` class (or a factory with its signature) to build the memory with,
@@ -285,12 +314,18 @@ class ReFERReplayBuffer(ReplayBuffer):
         value_network: TensorDictModuleBase | None = None,
         obs_normalizer: ObservationNormalizer | None = None,
         obs_norm_weight: float = 1e-3,
+        standardisation: str = "rms",
+        lr: float = 1e-4,
+        lr_anneal: float = 5e-7,
+        bootstrap_timeouts: bool = True,
         block_size: int = 16,
         keys: ReFERKeys | None = None,
         seed: int = 0,
         compile: bool = False,
         storage_cls: Callable[..., EpisodeStorage] = EpisodeStorage,
     ):
+        if standardisation not in STANDARDISATIONS:
+            raise ValueError(f"unknown standardisation {standardisation!r}: choose one of {STANDARDISATIONS}")
         self.keys = keys or ReFERKeys()
         storage = storage_cls(
             capacity, max_episode_steps=max_episode_steps, gamma=gamma, block_size=block_size, compile=compile
@@ -307,6 +342,9 @@ class ReFERReplayBuffer(ReplayBuffer):
         self.full_recompute_interval = int(full_recompute_interval)
         self.far_recount_interval = int(far_recount_interval)
         self.obs_norm_weight = float(obs_norm_weight)
+        self.standardisation = standardisation
+        self.lr, self.lr_anneal = float(lr), float(lr_anneal)
+        storage.bootstrap_timeouts = bool(bootstrap_timeouts)
         self.obs_normalizer = obs_normalizer
         self.value_network = value_network
         self.training_started = False
@@ -363,13 +401,26 @@ class ReFERReplayBuffer(ReplayBuffer):
         self._storage.c_max = self.schedule.c_max
         self.refresh_statistics(weight=1.0)
 
+    def statistics_rate(self) -> float:
+        """The rate the ``"smarties"`` standardisation moves its moments at now: ``min(1, 10 lr_k)``."""
+        return min(1.0, 10.0 * float(annealed(self.lr, self.schedule.step, self.lr_anneal)))
+
     def refresh_statistics(self, weight: float | None = None) -> None:
-        """Reward scale ``1 / RMS`` and normaliser moments from the memory, then recompute every target."""
+        """Reward standardisation and normaliser moments from the memory (``weight`` 1: exactly its moments; None:
+        the periodic update of `standardisation`), then recompute every target."""
         storage = self._storage
-        storage.reward_scale = 1.0 / (storage.reward_rms() + 1e-7)
+        if self.standardisation == "rms":
+            storage.reward_scale = 1.0 / (storage.reward_rms() + 1e-7)
+            obs_weight = self.obs_norm_weight if weight is None else weight
+        else:
+            rate = self.statistics_rate() if weight is None else float(weight)
+            mean, std = smarties_moments_update(storage.reward_shift, 1.0 / storage.reward_scale,
+                                                *storage.reward_moments(), rate)
+            storage.reward_shift, storage.reward_scale = mean, 1.0 / std
+            obs_weight = rate
         if self.obs_normalizer is not None:
             mean, std = storage.observation_moments()
-            self.obs_normalizer.update_(mean, std, self.obs_norm_weight if weight is None else weight)
+            self.obs_normalizer.update_(mean, std, obs_weight)
         storage.recompute_all()
 
     def sample(self, batch_size: int | None = None, return_info: bool = False):
