@@ -113,6 +113,19 @@ ABLATIONS = {a.name: a for a in (
              "[−6, 6]) on our Re = 400 wake stored over it, trained and evaluated on it",
              ("--set", "area=" + ",".join(f"{v:g}" for v in LARGE_AREA)), wake=LARGE_AREA_WAKE,
              wake_window=LARGE_WINDOW),
+    # the learner as the authors ran it (issue 44): smarties' V-RACER defaults of 2020 (`--smarties-2020`,
+    # navrl.experiment.config.smarties_2020) on the three swimmers, and on flow-blind one difference at a time
+    *(Ablation(f"{s}_smarties2020", s, "smarties' 2020 V-RACER defaults (--smarties-2020: centred rewards, N = N_min "
+               "= 2^14 sqrt(dim S + dim A), C 0.71 constant, lr 1e-4, F 1, beta 1e-4 and (1-beta)/beta, "
+               "D_KL(pi||mu))", ("--smarties-2020",)) for s in ("flow_blind", "vorticity", "velocity")),
+    Ablation("flow_blind_smarties2020_terminal", "flow_blind", "smarties' 2020 defaults with a timed-out episode "
+             "ended as terminal, V(s_T) = 0 (sendTermState; the preset bootstraps, sendLastState)",
+             ("--smarties-2020", "--set", "timeouts=terminal")),
+    Ablation("flow_blind_smarties2020_uncentred", "flow_blind", "smarties' 2020 defaults without reward centring "
+             "(rewards x 1/RMS, states at rate 1e-3: ours, and smarties' before 2020-03-06)",
+             ("--smarties-2020", "--set", "standardisation=rms")),
+    Ablation("flow_blind_centred_rewards", "flow_blind", "reward centring alone: smarties' standardisation "
+             "((r - mu)/sigma, moved at min(1, 10 lr_k)), all else ours", ("--set", "standardisation=smarties")),
     # the wake's share (issue 29): the middle rows trained on the family's Re = 100 and Re = 200 wakes
     *(Ablation(f"{s}_re{re}", s, f"the wake: our Re = {re} wake (the family's domain), trained and evaluated on it",
                wake=(float(re), 32, _FAMILY_DOMAIN)) for re in (100, 200) for s in ("flow_blind", "vorticity")),
