@@ -4,8 +4,8 @@ Why: a gradient step touches every run's memory twice (gather the minibatch and 
 new ``rho``/``V`` and refresh the coefficients before the sampled steps).  As a Python loop over ``K`` memories
 those ~25 small ops per run cost about as much as the stacked network step itself.  Here each run keeps an
 ordinary :class:`~navrl.vracer.episode_storage.EpisodeStorage` (its own ring, FIFO eviction, episode bookkeeping,
-reward shift and scale, ``c_max``, far count, full recomputes: all unchanged code), but the tensors behind it are slice ``k``
-of arena tensors, so the storage's own two per-step kernels
+reward shift and scale, ``c_max``, far count, full recomputes: all unchanged code), but the tensors behind it are
+slice ``k`` of arena tensors, so the storage's own two per-step kernels
 (:func:`~navrl.vracer.episode_storage.gather_minibatch`, :func:`~navrl.vracer.episode_storage.update_replayed_slots`)
 run once over all runs, with per-run row offsets.
 """

@@ -84,10 +84,10 @@ def update_replayed_slots(
     """Post-step update of distinct sampled slots (one compilable graph, all writes in place).
 
     ``c_max`` is ``[c_max, 1 / c_max]`` (``[n, 2]`` per slot for stacked memories), ``reward_affine`` the
-    ``(shift, scale)`` of :func:`learner_reward` (``[2]``, or ``[n, 2]``).  Stores ``rho``/``V``/target, returns the change of the far-policy count (``[runs]``: the ``n``
-    slots are ``runs`` memories' minibatches, run-major) and the mask of sampled steps that end a truncated
-    episode; rewrites the Retrace coefficients of the preceding steps,
-    ``Q_{t-1} = r_t + gamma (1 - rho_bar_t) V_t + gamma rho_bar_t Q_t``, and refreshes their block summaries
+    ``(shift, scale)`` of :func:`learner_reward` (``[2]``, or ``[n, 2]``).  Stores ``rho``/``V``/target, returns
+    the change of the far-policy count (``[runs]``: the ``n`` slots are ``runs`` memories' minibatches, run-major)
+    and the mask of sampled steps that end a truncated episode; rewrites the Retrace coefficients of the preceding
+    steps, ``Q_{t-1} = r_t + gamma (1 - rho_bar_t) V_t + gamma rho_bar_t Q_t``, and refreshes their block summaries
     (first steps of episodes write into the scratch sink instead).  ``size`` is one memory's ring size;
     ``row_base``/``table_base`` as in :func:`gather_minibatch`.  Stacked runs call it once for all their memories
     (:class:`~navrl.vracer.arena.MemoryArena`), element by element what each memory's own call computes.
