@@ -11,7 +11,9 @@
 reproduce.py, e.g. `-- --resume` or `-- --processes 1`); the baseline of an ablation on task T is
 `results/study_<T>/`.  `table` writes `results/ablations/ablations.csv`, `summary.json` and
 `figures/ablation_curves.png`, and prints the table as Markdown.  A flow ablation (e.g. `flow_blind_tall_domain`)
-first generates its wake with our solver into `runs/wakes/` (resumable), then trains and evaluates on it.
+first generates its wake with our solver into the wake cache (`~/.cache/navrl/wakes/`, or `$NAVRL_WAKES`;
+resumable; `envs.flow.wakes`), then trains and evaluates on it, naming the wake by its name
+(`cylinder_re400_n32_d-8_22_16`) in every record.
 `wakes` gathers the wake's share (`navrl.studies.ablations.wake_share`: the Re = 100 and 200 ablations, the study,
 the Reynolds family's velocity results and `results/reynolds/middle_rows/`, the study's flow-blind and vorticity
 policies unchanged on the other wakes) into `results/ablations/wake_share.csv`, `.json` and
@@ -42,8 +44,8 @@ from navrl.studies.figures import fig_ablation_curves, fig_wake_share
 from navrl.studies.published_results import LABELS, PUBLISHED
 
 ROOT = Path(__file__).resolve().parents[1]
-#: where a flow ablation's wake is generated (git-ignored; regenerated on demand)
-WAKES = ROOT / "runs" / "wakes"
+#: where a flow ablation's wake is generated: None for the wake cache (`envs.flow.wakes.wake_cache`)
+WAKES: Path | None = None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     status = sub.add_parser("status", help="where training ablations stand: wake, seeds, landed")
     status.add_argument("names", nargs="*", metavar="NAME", help="ablations (default: every one begun, not landed)")
     status.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
-    status.add_argument("--wakes", type=Path, default=WAKES, help="where flow ablations' wakes are generated")
+    status.add_argument("--wakes", type=Path, default=WAKES, help="where flow ablations' wakes are generated "
+                        "(default: the wake cache, ~/.cache/navrl/wakes or $NAVRL_WAKES)")
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)
     head, tail = argv[:cut], argv[cut + 1:]  # after --: reproduce.py's arguments
@@ -89,12 +92,13 @@ def main(argv: list[str] | None = None) -> int:
         extra = [*unknown, *tail]
         if args.wake_threads < 1:
             p.error(f"--wake-threads must be at least 1, got {args.wake_threads}")
-        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable; 40-85 min on one core)
+        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable; 25-75 min on one core)
             a.flow_path(WAKES, generate=True, threads=args.wake_threads)
-        cmd = [sys.executable, str(ROOT / "recipes" / "reproduce.py"),
-               *a.command(ROOT / "results" / "ablations" / a.name, WAKES), *extra]
+        cmd = [sys.executable, "recipes/reproduce.py", *a.command(Path("results") / "ablations" / a.name), *extra]
         print(" ".join(cmd[1:]), flush=True)
-        return subprocess.run(cmd).returncode  # the study's own script, with this ablation's arguments
+        # the study's own script, with this ablation's arguments, from the repository root: its records then name
+        # the files relative to it (and the wake by its name), not where this checkout is
+        return subprocess.run(cmd, cwd=ROOT).returncode
 
     if args.command == "wakes":
         return wake_table(args.results)

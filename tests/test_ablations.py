@@ -107,11 +107,12 @@ def test_peak_drop_measures_the_fall_from_the_best_evaluation():
 
 
 def test_a_flow_ablation_trains_and_evaluates_on_its_own_wake(tmp_path):
-    """`flow_blind_tall_domain` names its wake's file for reproduce.py; its evaluation-only twin swims the baseline's
+    """`flow_blind_tall_domain` names its wake for reproduce.py; its evaluation-only twin swims the baseline's
     policies through that wake. With the shipped wake copied to where the tall wake would be, nothing is generated
     and the result equals the baseline's own evaluation episode for episode."""
     import shutil
 
+    import h5py
     import torch
 
     from envs.flow.field import default_dataset_path
@@ -122,12 +123,13 @@ def test_a_flow_ablation_trains_and_evaluates_on_its_own_wake(tmp_path):
     from navrl.vracer.networks import make_actor_critic
 
     a = ABLATIONS["flow_blind_tall_domain"]
-    wake = tmp_path / "wakes" / "domain-8_22_16" / "re400_d32.h5"
-    assert a.trains and a.command(Path("x"), tmp_path / "wakes")[-2:] == ["--flow", str(wake)]
-    with pytest.raises(ValueError, match="data folder"):
-        a.command(Path("x"))
+    wake = tmp_path / "wakes" / "cylinder_re400_n32_d-8_22_16.h5"
+    assert a.trains and a.command(Path("x"))[-2:] == ["--flow", "cylinder_re400_n32_d-8_22_16"]  # by its name
+    assert a.flow_path(tmp_path / "wakes") == wake
     wake.parent.mkdir(parents=True)
     shutil.copy(default_dataset_path(), wake)
+    with h5py.File(wake, "r+") as f:  # the shipped wake's data, its attributes saying what the tall one's say
+        f.attrs["domain"] = [-8.0, 22.0, -16.0, 16.0]
     torch.manual_seed(0)
     base = tmp_path / "study_published"
     export_policy(base / "policies" / "flow_blind_seed0.pt", make_actor_critic(2, 1).net, {}, "flow_blind",
@@ -137,26 +139,38 @@ def test_a_flow_ablation_trains_and_evaluates_on_its_own_wake(tmp_path):
     rows = evaluate_ablation(twin, base, tmp_path / "out", episodes=64, data_dir=tmp_path / "wakes")
     same = evaluate_policy_file(base / "policies" / "flow_blind_seed0.pt", 64, task_preset("published"))
     assert rows[0]["success_rate"] == same.success_rate and rows[0]["timeout"] == same.failure_breakdown()["timeout"]
-    assert json.loads((tmp_path / "out" / "summary.json").read_text())["task"]["flow"] == str(wake)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["task"]["flow"] == "cylinder_re400_n32_d-8_22_16" and str(wake) not in json.dumps(summary)
 
 
 def test_the_area_and_wake_ablations_name_their_area_window_and_wakes(tmp_path, monkeypatch):
     """Issue 29's rows: the large area trains with `--area` on a wake stored over it (its window in the
     generating command), the Re = 100 / 200 rows on the family's wakes."""
+    import envs.flow.wakes as wakes
     import navrl.studies.reynolds as reynolds
     from navrl.experiment.config import VRACERConfig, task_of
     from navrl.studies.study import parse_overrides
 
     a = ABLATIONS["flow_blind_large_area"]
-    cmd = a.command(tmp_path / "out", tmp_path / "wakes")
+    cmd = a.command(tmp_path / "out")
     area = parse_overrides([cmd[cmd.index("--set") + 1]])["area"]
     assert area == (-2.0, 28.0, -10.0, 10.0)
     assert task_of(VRACERConfig(task="published", area=area)).area == area
-    assert cmd[cmd.index("--flow") + 1].endswith("domain-16_36_16/re400_d32.h5")
+    assert cmd[cmd.index("--flow") + 1] == "cylinder_re400_n32_d-16_36_16_w-2.5_28.5_-10.5_10.5"
     calls = []
-    monkeypatch.setattr(reynolds, "ensure_wake", lambda *args, **kw: calls.append((args, kw)) or Path("w.h5"))
-    a.flow_path(tmp_path, generate=True)
-    assert calls[0][1]["extra"] == ("--window", "-2.5", "28.5", "-10.5", "10.5")
+
+    def solver(cmd, **kw):  # the generation's command, its wake written where it asked
+        calls.append(cmd)
+        out = Path(cmd[cmd.index("--out") + 1])
+        out.write_bytes(b"")
+        return subprocess.CompletedProcess(cmd, 0, stdout="{}")
+
+    monkeypatch.setattr(wakes, "_run_solver", solver)
+    monkeypatch.setattr(wakes, "wake_checksum", lambda path: "0" * 64)
+    monkeypatch.setenv("NAVRL_GENERATE_WAKES", "1")
+    assert a.flow_path(tmp_path, generate=True) == tmp_path / f"{a.wake_name}.h5"
+    assert calls[0][calls[0].index("--domain"):calls[0].index("--out")] == [
+        "--domain", "-16", "36", "16", "--window", "-2.5", "28.5", "-10.5", "10.5"]
     window = a.wake_window
     assert window[0] < area[0] and window[1] > area[1] and window[2] < area[2] and window[3] > area[3]
     for re in (100, 200):
@@ -233,11 +247,14 @@ def test_a_flow_ablation_generates_its_wake_with_the_threads_asked_for(monkeypat
     calls = []
     monkeypatch.setattr(Ablation, "flow_path", lambda self, data_dir, generate=False, threads=1:
                         calls.append(("wake", self.name, generate, threads)) or Path("w.h5"))
-    monkeypatch.setattr(recipe.subprocess, "run", lambda cmd: calls.append(("train", cmd))
+    monkeypatch.setattr(recipe.subprocess, "run", lambda cmd, **kw: calls.append(("train", cmd, kw))
                         or subprocess.CompletedProcess(cmd, 0))
     assert recipe.main(["run", "vorticity_re100", "--wake-threads", "2", "--", "--seeds", "3"]) == 0
-    assert calls[0] == ("wake", "vorticity_re100", True, 2)  # generated first (the command then names its file)
-    assert calls[-1][0] == "train" and calls[-1][1][-2:] == ["--seeds", "3"]
+    assert calls[0] == ("wake", "vorticity_re100", True, 2)  # generated first (the command then names it)
+    _, cmd, kw = calls[-1]
+    assert cmd[-2:] == ["--seeds", "3"] and kw["cwd"] == ROOT  # from the root, so that its records are relative
+    assert cmd[1] == "recipes/reproduce.py" and cmd[cmd.index("--out") + 1] == "results/ablations/vorticity_re100"
+    assert cmd[cmd.index("--flow") + 1] == "cylinder_re100_n32_d-16_22_16"
     calls.clear()
     with pytest.raises(SystemExit):
         recipe.main(["run", "vorticity_re100", "--wake-threads", "0"])

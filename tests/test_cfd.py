@@ -182,14 +182,14 @@ def test_wake_family_paths_commands_and_the_shipped_wake_validates(tmp_path):
     from navrl.studies.reynolds import ensure_wake, generate_command, validate_wake, wake_path
 
     assert wake_path(400.0, tmp_path) == default_dataset_path()
-    assert wake_path(200.0, tmp_path) == tmp_path / "re200_d32.h5"
+    assert wake_path(200.0, tmp_path) == tmp_path / "cylinder_re200_n32_d-8_22_8.h5"  # named by what it is
     assert ensure_wake(400.0, tmp_path) == default_dataset_path()  # shipped: nothing generated
-    tall = tmp_path / "domain-8_22_16" / "re400_d32.h5"  # a taller domain at Re = 400 is not the shipped wake
+    tall = tmp_path / "cylinder_re400_n32_d-8_22_16.h5"  # a taller domain at Re = 400 is not the shipped wake
     assert wake_path(400.0, tmp_path, domain=(-8, 22, 16)) == tall
     assert wake_path(400.0, tmp_path, domain=(-8, 22, 8)) == default_dataset_path()  # the default domain is
     cmd = generate_command(1000.0, tmp_path / "x.h5", 48, threads=1, domain=(-8, 22, 16))
-    assert cmd[1:] == ["-m", "envs.flow.cfd", "--re", "1000", "--diameter-cells", "48", "--out",
-                       str(tmp_path / "x.h5"), "--threads", "1", "--domain", "-8", "22", "16"]
+    assert cmd[1:] == ["-m", "envs.flow.cfd", "--re", "1000", "--diameter-cells", "48", "--domain", "-8", "22",
+                       "16", "--out", str(tmp_path / "x.h5"), "--threads", "1"]
     v = validate_wake(default_dataset_path())
     assert v["ok"] and v["results"]["re"] == 400 and {c["quantity"] for c in v["checks"]} >= {"St", "mean C_d"}
 
@@ -206,18 +206,23 @@ def test_the_family_is_generated_in_its_own_domain_except_the_shipped_wake(tmp_p
     assert family_domain(200.0) == FAMILY_DOMAIN == (-16.0, 22.0, 16.0)
     assert family_domain(400.0) is None  # the shipped wake
     assert family_domain(400.0, (-16, 22, 16)) == FAMILY_DOMAIN and family_domain(200.0, (-8, 22, 8)) is None
-    assert wake_path(100.0, tmp_path, domain=family_domain(100.0)) == tmp_path / "domain-16_22_16" / "re100_d32.h5"
+    assert wake_path(100.0, tmp_path, domain=family_domain(100.0)) == tmp_path / "cylinder_re100_n32_d-16_22_16.h5"
     # the recipe looks for (and would generate) Re = 200 there by default: a file put there is the one it validates
-    member = tmp_path / "domain-16_22_16" / "re200_d32.h5"
-    member.parent.mkdir()
+    # (the shipped wake's data, its attributes saying what that name's file says), recorded by its name
+    import h5py
+
+    member = tmp_path / "cylinder_re200_n32_d-16_22_16.h5"
     shutil.copy(default_dataset_path(), member)
+    with h5py.File(member, "r+") as f:
+        f.attrs["re"], f.attrs["domain"] = 200.0, [-16.0, 22.0, -16.0, 16.0]
     root = Path(__file__).resolve().parents[1]
     run = subprocess.run([sys.executable, str(root / "recipes" / "reynolds_family.py"), "validate", "--re", "200",
                           "400", "--data-dir", str(tmp_path), "--out", str(tmp_path / "v")],
                          capture_output=True, text=True, timeout=300)
     report = json.loads((tmp_path / "v" / "validation.json").read_text())
-    assert report["wakes"]["200"]["path"] == str(member), run.stderr
-    assert report["wakes"]["400"]["path"] == str(default_dataset_path())
+    assert report["wakes"]["200"]["wake"] == "cylinder_re200_n32_d-16_22_16", run.stderr
+    assert report["wakes"]["400"]["wake"] == "cylinder_re400"
+    assert str(tmp_path) not in json.dumps(report)  # a record names wakes, not where this machine keeps them
 
 
 def test_policies_are_grouped_by_the_wakes_they_were_trained_on(tmp_path):
@@ -242,6 +247,7 @@ def test_policies_are_grouped_by_the_wakes_they_were_trained_on(tmp_path):
     gone = tmp_path / "elsewhere" / "domain-16_40_8"  # trained on another machine: read from `wake_path`'s name
     assert trained_reynolds({"task": {"flow": f"{gone}/re100_d32.h5,{gone}/re1000_d48.h5"}}) == (100.0, 1000.0)
     assert trained_reynolds({"task": {"flow": f"{gone}/my_wake.h5"}}) is None
+    assert trained_reynolds({"task": {"flow": "cylinder_re100_n32_d-16_40_8,cylinder_re400"}}) == (100.0, 400.0)
 
     root = Path(__file__).resolve().parents[1]
     policy = root / "results" / "study_published" / "policies" / "velocity_seed0.pt"
@@ -251,8 +257,8 @@ def test_policies_are_grouped_by_the_wakes_they_were_trained_on(tmp_path):
                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert run.returncode == 0, run.stderr
     rows = list(csv.DictReader(open(out / "success_vs_re.csv")))
-    assert [(r["trained_on_re"], r["re"], r["episodes"], Path(r["flow"]).name) for r in rows] == [
-        ("400", "200.0", "16", "re200.h5"), ("400", "400.0", "16", "cylinder_re400.h5")]
+    assert [(r["trained_on_re"], r["re"], r["episodes"], r["flow"]) for r in rows] == [  # wakes by their names
+        ("400", "200.0", "16", "cylinder_re200_n32_d-8_22_8"), ("400", "400.0", "16", "cylinder_re400")]
     assert all(0 <= float(r["success_percent"]) <= 100 for r in rows)
     assert (out / "success_vs_re.png").stat().st_size > 0
 

@@ -291,10 +291,9 @@ class FlowField:
         """
         path = Path(path) if path is not None else default_dataset_path()
         if not path.exists():
-            raise FileNotFoundError(
-                f"flow dataset {path} does not exist; generate one with "
-                f"`python -m envs.flow.cfd --re 400 --diameter-cells 32 --out {path}`"
-            )
+            from .wake_names import generation_hint  # the wake's own command when the file name says which wake it is
+
+            raise FileNotFoundError(f"flow dataset {path} does not exist; {generation_hint(path)}")
         unknown = [c for c in channels if c not in STORED_CHANNELS + GRADIENT_CHANNELS]
         if unknown:
             raise FlowFieldError(f"unknown channels {unknown}; known: {STORED_CHANNELS + GRADIENT_CHANNELS}")

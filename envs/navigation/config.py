@@ -41,8 +41,9 @@ class NavigationConfig:
     #: how arrival is judged: ``"step_end"`` (the letter: the position after each Euler step lies within the success
     #: radius) or ``"segment"`` (the straight segment a step sweeps comes within it: closest approach)
     arrival: str = "step_end"
-    #: the flow the swimmers cross (`envs.navigation.flows.FLOWS`): ``"cylinder_re400"`` (the packaged wake) or
-    #: ``"double_gyre"`` (analytic, built for this task's swim speed); a dataset path given to the env overrides it
+    #: the flow the swimmers cross (`envs.navigation.flows`): ``"cylinder_re400"`` (the packaged wake),
+    #: ``"double_gyre"`` (analytic, built for this task's swim speed), a generated wake's name
+    #: (``"cylinder_re100_n32_d-16_22_16"``, `envs.flow.wakes`), a dataset path, or members joined by commas
     flow: str = "cylinder_re400"
 
     def __post_init__(self) -> None:
@@ -126,8 +127,13 @@ def task_name(config: NavigationConfig) -> str:
 
 def task_numbers(config: NavigationConfig) -> dict:
     """Every number of the task as plain JSON values (tuples as lists): `NavigationConfig(**...)` inverts it once
-    the lists are tuples again."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()}
+    the lists are tuples again.  The flow is recorded by its name (`envs.flow.wakes.flow_name`: a path to
+    our solver's wake becomes the wake's name), so that the record builds the same task on another machine."""
+    from ..flow.wakes import flow_name  # HDF5 and the solver's numbers only when a task is recorded
+
+    numbers = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()}
+    numbers["flow"] = flow_name(config.flow)
+    return numbers
 
 
 def task_record(config: NavigationConfig) -> dict:

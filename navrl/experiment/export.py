@@ -15,7 +15,9 @@ import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
 
+from envs.flow.wakes import WakeSpec, ensure_wake_file
 from envs.navigation import NavigationConfig, NavigationEnv, task_name, task_numbers, task_preset
+from envs.navigation.flows import check_flow_checksums, flow_checksums, flow_members
 from navrl.policies import build_policy
 
 from .checkpoint import load_checkpoint, save_checkpoint
@@ -27,7 +29,9 @@ def policy_payload(net: torch.nn.Module, net_kwargs: dict, sensors: str, config:
     whose builder rebuilds it (`navrl.policies.POLICY_BUILDERS`), the network's weights and the keyword arguments
     that rebuild it (`net` has ``obs_dim`` and ``action_dim``), the sensors and the task.  `sensor_noise`
     records the σ its flow sensors were trained with (`RunConfig.sensor_noise`), so that a noise sweep can tell
-    a noise-trained swimmer from an exact-trained one; the policy itself does not use it."""
+    a noise-trained swimmer from an exact-trained one; the policy itself does not use it.  The task's flow is
+    recorded by its name (`envs.navigation.task_numbers`), and ``flow_sha256`` by the checksum of each stored
+    member's file (`envs.navigation.flows.flow_checksums`): `env_for` says if a wake of that name differs later."""
     return {
         "algorithm": algorithm,
         "net": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
@@ -36,6 +40,7 @@ def policy_payload(net: torch.nn.Module, net_kwargs: dict, sensors: str, config:
         "task": task_numbers(config),
         "task_name": task_name(config),  # "letter", "published" or "custom": which task the policy learned
         "sensor_noise": float(sensor_noise),
+        "flow_sha256": flow_checksums(config.flow),
     }
 
 
@@ -75,10 +80,20 @@ def env_for(payload: dict, num_swimmers: int, device: torch.device | str = "cpu"
             config: NavigationConfig | None = None, **kwargs) -> NavigationEnv:
     """The env for a saved policy (any learner's): its sensor set on the task it was trained for, or on the named
     `task` preset, or on the task numbers `config`; `kwargs` go to the env (e.g. ``flow=``).  The one way a
-    policy's env is built."""
+    policy's env is built.
+
+    A flow named by a generated wake's name is generated into the wake cache first if it is not there
+    (`envs.flow.wakes`); a member the policy recorded a checksum for (``flow_sha256``) is compared with its file,
+    with a warning if they differ (`envs.navigation.flows.check_flow_checksums`)."""
     if task and config is not None:
         raise ValueError("give task (a preset's name) or config (task numbers), not both")
     config = config if config is not None else task_preset(task) if task else task_config(payload)
+    flow = kwargs.get("flow", config.flow)
+    if isinstance(flow, str | Path) and payload.get("flow_sha256"):
+        for member in flow_members(flow):  # generated first where missing, so that its checksum can be read
+            if WakeSpec.parse(member) is not None:
+                ensure_wake_file(member)
+        check_flow_checksums(flow, payload["flow_sha256"])
     return NavigationEnv(num_swimmers, sensors=payload["sensors"], config=config, device=device, **kwargs)
 
 

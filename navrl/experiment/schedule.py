@@ -33,8 +33,9 @@ from .stacked_runs import train_many
 __all__ = ["STEP_COST_MS", "TRANSITIONS_PER_EPISODE", "ProcessPlan", "estimated_steps", "plan_processes",
            "stack_cost", "train_in_processes"]
 
-#: measured transitions per training episode over a default 20,000-episode run (results/training/*.json: flow-blind
-#: 1,012,480 / 20,001; vorticity 1,324,032 / 20,000; velocity 1,543,168 and 1,802,752 / 20,000, their mean); any
+#: measured transitions per training episode over a default 20,000-episode run (results/training/*_seed0.json:
+#: flow-blind 1,012,480 / 20,001; vorticity 1,324,032 / 20,000; velocity 1,802,752 and, before the fused step,
+#: 1,543,168 / 20,000 (git show 0fd319e:results/training/velocity_seed0_idle_before_fused.json), their mean); any
 #: other sensor set is assumed to cost what velocity does
 TRANSITIONS_PER_EPISODE = {"flow_blind": 51.0, "vorticity": 66.0, "velocity": 84.0}
 #: the stacked step's cost model ``a + b K`` in ms on one thread (fitted to `bench_multirun.py` rows on this 2-core

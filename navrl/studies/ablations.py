@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .published_results import published_for
+from .records import record_path
 from .study import mean_std
 
 __all__ = ["ABLATIONS", "Ablation", "WAKE_SHARE_RE", "ablation_status", "compare", "evaluate_ablation",
@@ -49,24 +50,32 @@ class Ablation:
         """False for an evaluation-only ablation (the baseline study's policies on the changed task or flow)."""
         return not (self.evaluate_task or self.evaluation_only)
 
-    def command(self, out: Path, data_dir: Path | None = None) -> list[str]:
-        """The `recipes/reproduce.py` arguments of this ablation (a flow ablation also names its wake's file under
-        `data_dir`: generate it first with `flow_path(data_dir, generate=True)`)."""
-        flow = ["--flow", str(self.flow_path(data_dir))] if self.wake is not None else []
+    @property
+    def wake_name(self) -> str:
+        """The name of a flow ablation's wake (`envs.flow.wakes`: ``cylinder_re100_n32_d-16_22_16``): what its
+        command and its records say, on any machine."""
+        from envs.flow.wakes import DEFAULT_WINDOW, WakeSpec
+
+        if self.wake is None:
+            raise ValueError(f"{self.name} is not a flow ablation")
+        re, cells, domain = self.wake
+        return WakeSpec(re, cells, domain, self.wake_window or DEFAULT_WINDOW).name
+
+    def command(self, out: Path) -> list[str]:
+        """The `recipes/reproduce.py` arguments of this ablation; a flow ablation names its wake (`wake_name`), which
+        the study reads from the wake cache (generate it first with `flow_path(generate=True)`)."""
+        flow = ["--flow", self.wake_name] if self.wake is not None else []
         return ["--task", self.task, "--swimmers", self.swimmer, "--seeds", str(self.seeds), "--out", str(out),
                 *self.reproduce_args, *flow]
 
-    def flow_path(self, data_dir: Path | None, generate: bool = False, threads: int | None = 1) -> Path:
-        """The file of this ablation's wake under `data_dir` (generated first if `generate` and missing)."""
-        from .reynolds import ensure_wake, wake_path
+    def flow_path(self, data_dir: Path | None = None, generate: bool = False, threads: int | None = 1) -> Path:
+        """The file of this ablation's wake, ``<data_dir>/<wake_name>.h5`` (`data_dir` default the wake cache,
+        `envs.flow.wakes.wake_cache`), generated first if `generate` and missing."""
+        from envs.flow.wakes import ensure_wake_file, wake_file
 
-        if self.wake is None or data_dir is None:
-            raise ValueError(f"{self.name} is not a flow ablation, or no data folder was given for its wake")
-        re, cells, domain = self.wake
         if generate:
-            extra = ("--window", *(f"{v:g}" for v in self.wake_window)) if self.wake_window else ()
-            return ensure_wake(re, data_dir, cells, threads, domain, extra=extra)
-        return wake_path(re, data_dir, cells, domain)
+            return ensure_wake_file(self.wake_name, data_dir, threads)
+        return wake_file(self.wake_name, data_dir)
 
 
 #: the Re = 400 wake at 32 cells per D in a domain twice as tall as the shipped one (±16 D: blockage 3.1 %)
@@ -132,7 +141,7 @@ ABLATIONS = {a.name: a for a in (
 )}
 
 
-def ablation_status(ablation: Ablation, results: Path, data_dir: Path) -> dict:
+def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = None) -> dict:
     """Where a training ablation stands, from its files alone: for one that is trained over several sittings.
 
     ``wake`` (flow ablations; else None): ``"ready"`` when its file is there, ``"<phase> at t = … D/U∞"`` from the
@@ -149,7 +158,7 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path) -> dict:
     folder = Path(results) / "ablations" / ablation.name
     wake = None
     if ablation.wake is not None:
-        path = ablation.flow_path(Path(data_dir))
+        path = ablation.flow_path(data_dir)
         ckpt = path.with_suffix(".ckpt")
         if path.exists():
             wake = "ready"
@@ -186,7 +195,7 @@ def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: i
     if ablation.trains:
         raise ValueError(f"{ablation.name} is a training ablation: run it with recipes/ablations.py run")
     changes = dict(ablation.evaluate_task)
-    if ablation.wake is not None:
+    if ablation.wake is not None:  # generated into `data_dir` if missing; its records name it (`flow_name`)
         changes["flow"] = str(ablation.flow_path(data_dir, generate=True))
     task = task_preset(ablation.task, **changes)
     policies = sorted((Path(baseline) / "policies").glob(f"{ablation.swimmer}_seed*.pt"))
@@ -199,15 +208,15 @@ def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: i
         rows.append({"swimmer": ablation.swimmer, "seed": int(path.stem.rsplit("_seed", 1)[1]),
                      "success_rate": res.success_rate, "exit": o["exit"], "collision": o["collision"],
                      "timeout": o["timeout"], **res.end_breakdown(), "episodes": res.episodes,
-                     "policy": str(path)})
+                     "policy": record_path(path)})
     Path(out).mkdir(parents=True, exist_ok=True)
     with open(Path(out) / "runs.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
     (Path(out) / "summary.json").write_text(json.dumps(
-        {"ablation": ablation.name, "what": ablation.what, "baseline": str(baseline), "task": task_record(task),
-         "episodes_per_run": episodes, "runs": rows}, indent=2))
+        {"ablation": ablation.name, "what": ablation.what, "baseline": record_path(baseline),
+         "task": task_record(task), "episodes_per_run": episodes, "runs": rows}, indent=2))
     return rows
 
 

@@ -1,6 +1,6 @@
 #!/bin/bash
 # CPU seconds of a default run's processes and threads, 45 s into its first 3,000 episodes (from /proc).
-#   bash results/benchmarks/targets_2026-12-23/scripts/worker_cpu.sh > results/benchmarks/targets_2026-12-23/worker_cpu.log
+#   bash benchmarks/worker_cpu.sh > results/benchmarks/wall_clock_targets/worker_cpu.log
 out=$(mktemp -d)
 uptime
 python recipes/train_velocity.py --no-progress --episodes 3000 --eval-every 100000 --final-eval-episodes 100 \

@@ -1,7 +1,7 @@
 """A gauge of this machine's speed at the moment: a bare eager MLP + Adam step of the run's network size (one
 thread, Python-bound) and ten 256 x 128 x 128 products (MKL-bound), each the median of 15 bursts of 100.
 
-    python results/benchmarks/targets_2026-12-23/scripts/gauge.py      # T=2 for two threads
+    python benchmarks/gauge.py      # T=2 for two threads
 
 The two move apart: the same minute can be fast for one and slow for the other (``graph_alone_*.log``).
 """

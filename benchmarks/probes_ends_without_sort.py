@@ -3,14 +3,19 @@
 
 Run from the repository root (``PYTHONPATH`` set to the tree measured); each prints what the docs quote:
 
-    python results/benchmarks/ends_first_2026-12-23/scripts/probes.py ends         # ends_first against the sort
-    python .../probes.py same                                                      # ... bit for bit, 384 steps
-    python .../probes.py inductor '{"cpp.min_chunk_size": 65536}' '{"cpp.threads": 1}'
-    python .../probes.py inductor '{"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN"}'
-    python .../probes.py kernels                                                   # torch.profiler, kernel level
-    python .../probes.py run --sort -- --no-progress --episodes 2001 --eval-every 2000 --final-eval-episodes 100
-    python .../probes.py run --time-graph -- --no-progress --episodes 6000 --eval-every 100000 ...
-    python .../probes.py pyspy results/benchmarks/ends_first_2026-12-23/pyspy_5000ep_main.txt.gz
+    python benchmarks/probes_ends_without_sort.py ends        # ends_first against the sort
+    python benchmarks/probes_ends_without_sort.py same        # ... bit for bit, 384 steps
+    python benchmarks/probes_ends_without_sort.py inductor '{"cpp.min_chunk_size": 65536}' '{"cpp.threads": 1}'
+    python benchmarks/probes_ends_without_sort.py inductor \
+        '{"max_autotune": True, "max_autotune_gemm_backends": "CPP,ATEN"}'
+    python benchmarks/probes_ends_without_sort.py kernels     # torch.profiler, kernel level
+    python benchmarks/probes_ends_without_sort.py run --sort -- --no-progress --episodes 2001 --eval-every 2000 \
+        --final-eval-episodes 100
+    python benchmarks/probes_ends_without_sort.py run --time-graph -- --no-progress --episodes 6000 \
+        --eval-every 100000 ...
+    python benchmarks/probes_ends_without_sort.py pyspy results/benchmarks/ends_without_sort/pyspy_5000ep_main.txt.gz
+
+Records: results/benchmarks/ends_without_sort/ (its README says the machine, the load and the commit measured).
 
 `ends`, `same`, `inductor` and `kernels` step V-RACER trainers on a full synthetic 2^16-step memory of 400-step
 episodes (``benchmarks/bench_vracer_step.make_full_step``), B = 256, 4 observations, 2 actions, 128 fused steps a
@@ -38,7 +43,7 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[4]
+ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_vracer_step import make_full_step  # noqa: E402
@@ -172,7 +177,7 @@ def pyspy(raw: str) -> None:
 def run(args) -> None:
     if args.sort:  # from this file imported as a module: dynamo resolves its globals there, not in __main__
         sys.path.insert(0, str(Path(__file__).resolve().parent))
-        from probes import by_sort as sort_rows
+        from probes_ends_without_sort import by_sort as sort_rows
 
         fs.ends_first = sort_rows
     if args.time_graph:

@@ -2,14 +2,16 @@
 
 Run from the repository root (``PYTHONPATH`` set to the tree measured); each prints what the docs quote:
 
-    python results/benchmarks/host_trim_2026-12-23/scripts/probes.py rate --threads 2 --mode eager
-    python results/benchmarks/host_trim_2026-12-23/scripts/probes.py rate --threads 2 --mode compiled
-    python results/benchmarks/host_trim_2026-12-23/scripts/probes.py rate --threads 1 --mode compiled
-    TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python .../probes.py rate --threads 2 --mode compiled \
-        [--inductor-flag cpp_wrapper_build_separate]    # a cold first call: the compile time
-    python .../probes.py profile                        # torch.profiler over 512 fused steps (Python host code)
-    python .../probes.py evaluation POLICY.pt           # 500/2,500-episode evaluations, flow compiled or eager
-    python .../probes.py pyspy RAW.txt[.gz]             # shares of a `py-spy record -f raw -t` of a run
+    python benchmarks/probes_step_host_code.py rate --threads 2 --mode eager
+    python benchmarks/probes_step_host_code.py rate --threads 2 --mode compiled
+    python benchmarks/probes_step_host_code.py rate --threads 1 --mode compiled
+    TORCHINDUCTOR_CACHE_DIR=$(mktemp -d) python benchmarks/probes_step_host_code.py rate --threads 2 \
+        --mode compiled [--inductor-flag cpp_wrapper_build_separate]    # a cold first call: the compile time
+    python benchmarks/probes_step_host_code.py profile               # torch.profiler over 512 fused steps
+    python benchmarks/probes_step_host_code.py evaluation POLICY.pt  # 500/2,500-episode evaluations
+    python benchmarks/probes_step_host_code.py pyspy RAW.txt[.gz]    # shares of a `py-spy record -f raw -t`
+
+Records: results/benchmarks/step_host_code/ (its README says the machine, the load and the commits measured).
 
 `rate` and `profile` step a V-RACER trainer on a full synthetic 2^16-step memory of 400-step episodes
 (``benchmarks/bench_vracer_step.synthetic_batch``), B = 256, 4 observations, 2 actions, the fused step 4 to a graph.

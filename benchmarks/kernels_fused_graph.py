@@ -1,8 +1,10 @@
 """The fused graph under torch.profiler with inductor's kernel profile, kernel by kernel, at a given memory size.
 
-    python results/benchmarks/targets_2026-12-23/scripts/kernels.py [MEMORY]      # default 65536; logs: kernels_*.log
+    python benchmarks/kernels_fused_graph.py [MEMORY]  # default 65536
 
-The trainer is `../ends_first_2026-12-23/scripts/probes.py`'s `trainer` (`bench_vracer_step.make_full_step`: a
+Records: results/benchmarks/wall_clock_targets/kernels_*.log (its README: machine, load, commit).
+
+The trainer is `benchmarks/probes_ends_without_sort.py`'s `trainer` (`bench_vracer_step.make_full_step`: a
 full synthetic memory of 400-step episodes, B = 256, four steps a graph, two threads), with ``MEMORY`` slots;
 256 steps are profiled after 512 of warm-up, and the 45 largest self times are printed with their calls and time
 a call.
@@ -13,8 +15,8 @@ from pathlib import Path
 
 from torch.profiler import ProfilerActivity, profile
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "ends_first_2026-12-23" / "scripts"))
-import probes  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import probes_ends_without_sort as probes  # noqa: E402
 
 memory = int(sys.argv[1]) if len(sys.argv) > 1 else 2**16
 burst = probes.trainer({"cpp.enable_kernel_profile": True, "cpp.descriptive_names": "original_aten"},

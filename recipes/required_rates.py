@@ -1,6 +1,6 @@
 """What issue 27's two wall-clock targets ask of the V-RACER step, from the committed runs.
 
-    python results/benchmarks/targets_2026-12-23/required_rates.py
+    python recipes/required_rates.py
 
 A run of the default recipe does a fixed number of gradient steps for its 20,000 episodes (one per two
 transitions collected), and that number is set by the trajectory: how long seed 0's swimmers keep timing out.
@@ -20,26 +20,27 @@ import json
 import re
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[3]
+ROOT = Path(__file__).resolve().parents[1]
 TRAINING = ROOT / "results" / "training"
-TRAJECTORIES = {  # file tag: the code that made the runs
-    "_2026-12-20": "30d7ebb (V(s_T) on every row; 2026-12-20)",
-    "_fae7b69": "fae7b69 (V(s_T) on 16 rows, chosen by a sort)",
-    "": "1c07ee3 = main (16 rows, chosen by a cumulative sum)",
+TARGETS = ROOT / "results" / "benchmarks" / "wall_clock_targets"
+TRAJECTORIES = {  # (folder, file tag): the code that made the runs
+    (TARGETS / "runs", "_every_row"): "30d7ebb (V(s_T) on every row; 2026-12-20)",
+    (TARGETS / "runs", "_sorted_ends"): "fae7b69 (V(s_T) on 16 rows, chosen by a sort)",
+    (TRAINING, ""): "1c07ee3 = main (16 rows, chosen by a cumulative sum)",
 }
 GRAPH_LOGS = [  # benchmark logs of main's fused graph alone at the default 2^16 memory: medians in steps/s
-    "results/benchmarks/ends_first_2026-12-23/probes_ends.log",
-    "results/benchmarks/ends_first_2026-12-23/probes_inductor.log",
-    "results/benchmarks/ends_2026-12-23/bench_fused_ends_65536.log",
-    "results/benchmarks/targets_2026-12-23/graph_alone_65536.log",
+    "results/benchmarks/ends_without_sort/probes_ends.log",
+    "results/benchmarks/ends_without_sort/probes_inductor.log",
+    "results/benchmarks/refresh_ends_only/bench_fused_ends_65536.log",
+    "results/benchmarks/wall_clock_targets/graph_alone_65536.log",
 ]
 #: how those logs name the default graph (not the sort, the every-row graph or another inductor option)
 DEFAULT_GRAPH = re.compile(r"^(cumsum \(ends_first\)|default|ends_per_step= 16:)\s+median\s+(\d+) steps/s")
 WALL_TARGET_S, TIME_TO_95_TARGET_S = 14 * 60, 5 * 60
 
 
-def load(name: str) -> dict:
-    return json.loads((TRAINING / name).read_text())
+def load(folder: Path, name: str) -> dict:
+    return json.loads((folder / name).read_text())
 
 
 def graph_medians() -> list[tuple[float, str]]:
@@ -56,10 +57,11 @@ def graph_medians() -> list[tuple[float, str]]:
 def main() -> None:
     fastest_run = 0.0
     rows = []
-    for tag, code in TRAJECTORIES.items():
-        full, t95 = load(f"velocity_seed0_idle{tag}.json"), load(f"velocity_seed0_time_to_95{tag}.json")
+    for (folder, tag), code in TRAJECTORIES.items():
+        full = load(folder, f"velocity_seed0_idle{tag}.json")
+        t95 = load(folder, f"velocity_seed0_time_to_95{tag}.json")
         fastest_run = max(fastest_run, full["gradient_steps_per_second"], t95["gradient_steps_per_second"])
-        evals = load(f"velocity_seed0_idle{tag}_evaluations.json")["periodic_evaluations"]
+        evals = load(folder, f"velocity_seed0_idle{tag}_evaluations.json")["periodic_evaluations"]
         first = next(e for e in evals if e["success_rate"] >= 0.95)  # the default run's first >= 95 % evaluation
         rows.append((code, full, t95, first["wall_seconds"]))
     graph = graph_medians()

@@ -1,7 +1,7 @@
 """Print a run's periodic evaluations (TensorBoard ``eval/success_rate`` and ``eval/wall_seconds``) as the committed
 ``*_evaluations.json`` files hold them.
 
-    python results/benchmarks/ends_2026-12-23/evaluations_from_tensorboard.py RUN_DIR "how the run was made"
+    python benchmarks/evaluations_from_tensorboard.py RUN_DIR "how the run was made"
 """
 
 import glob

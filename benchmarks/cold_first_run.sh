@@ -1,7 +1,7 @@
 #!/bin/bash
 # A first run on a machine, as a newcomer sees it: an empty inductor cache, the progress bar on, 1,000 episodes
 # (the fused step's graph compiles once the memory holds its 8,192 warm-up frames, at ~470 episodes).
-#   bash results/benchmarks/targets_2026-12-23/scripts/cold_first_run.sh > results/benchmarks/targets_2026-12-23/cold_first_run.log
+#   bash benchmarks/cold_first_run.sh > results/benchmarks/wall_clock_targets/cold_first_run.log
 out=$(mktemp -d)
 uptime
 /usr/bin/time -f "wall %e s" env TORCHINDUCTOR_CACHE_DIR="$out/inductor" python recipes/train_velocity.py --progress \

@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
-# before (fa1de77, /work/wt_before) and after (HEAD, /work/main), interleaved, one torch thread, idle machine
-B=/work/wt_before; A=/work/main; OUT=/work/bench_ab; mkdir -p $OUT
+# before and after a change, interleaved, one torch thread, idle machine: the records of
+# results/benchmarks/structure_before_after/ (before: a worktree at fa1de77; after: this checkout at the commit after)
+#   bash benchmarks/structure_ab.sh BEFORE_WORKTREE [AFTER_WORKTREE (default .)] [OUT (default runs/structure_ab)]
+B=$(realpath "${1:?the worktree measured as before, e.g. git worktree add ../before fa1de77}")
+A=$(realpath "${2:-.}"); OUT=$(realpath -m "${3:-runs/structure_ab}"); mkdir -p "$OUT"
 run() { local side=$1; shift; local d=$B; [ "$side" = after ] && d=$A; (cd $d && OMP_NUM_THREADS=1 PYTHONPATH=$d "$@"); }
 { date; uptime; } > $OUT/load_start.txt
 for round in 1 2; do
