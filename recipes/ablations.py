@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         extra = [*unknown, *tail]
         if args.wake_threads < 1:
             p.error(f"--wake-threads must be at least 1, got {args.wake_threads}")
-        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable; 25-75 min on one core)
+        if a.wake is not None:  # a flow ablation: its wake first (our solver, resumable; 20-90 min on one core)
             a.flow_path(WAKES, generate=True, threads=args.wake_threads)
         cmd = [sys.executable, "recipes/reproduce.py", *a.command(Path("results") / "ablations" / a.name), *extra]
         print(" ".join(cmd[1:]), flush=True)

@@ -1,6 +1,6 @@
 """A family of wakes (Re = 100, 200, 400, 1000): generate and validate them, and swim trained policies through each.
 
-    python recipes/reynolds_family.py validate                      # generate what is missing (CFD, 25-55 min per
+    python recipes/reynolds_family.py validate                      # generate what is missing (CFD, 25-70 min per
                                                                     # Re on one core), validate every wake
     python recipes/reynolds_family.py evaluate results/study_published/policies/velocity_seed*.pt
     python recipes/reynolds_family.py validate --re 200 --domain -8 22 8    # in the solver's own, smaller domain

@@ -46,7 +46,7 @@ def test_the_command_is_the_wake_own_and_the_expected_time_follows_its_lattice(t
     assert WakeSpec(200, 32, u_lattice=0.1).solver_args()[-2:] == ["--u-lattice", "0.1"]
     # the family's Re = 100 wake took 44 min on one core (results/reynolds/generate_re100_d32_domain-16_22_16.log)
     lo, hi = WakeSpec(100, 32, (-16, 22, 16)).expected_minutes()
-    assert lo < 44 < hi and hi < 60
+    assert lo < 44 < hi < 75
     small_lo, _ = WakeSpec(100).expected_minutes()
     assert small_lo < lo / 2  # the solver's own domain has 2.6 times fewer nodes
 

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from .cfd.solver import CylinderConfig
 
-__all__ = ["DEFAULT_DOMAIN", "DEFAULT_WINDOW", "MLUPS_ONE_CORE", "SHIPPED", "SIMULATED_TIME", "WakeSpec",
-           "generation_hint", "legacy_wake", "spec_of", "wake_cache"]
+__all__ = ["DEFAULT_DOMAIN", "DEFAULT_WINDOW", "MLUPS_ONE_CORE", "MLUPS_SLOWEST", "SHIPPED", "SIMULATED_TIME",
+           "WakeSpec", "generation_hint", "legacy_wake", "spec_of", "wake_cache"]
 
 #: the shipped wake's name (`envs.navigation.flows.FLOWS`): the solver's defaults at Re = 400
 SHIPPED = "cylinder_re400"
@@ -24,8 +24,9 @@ DEFAULT_DOMAIN = (_DEFAULTS.x_min, _DEFAULTS.x_max, _DEFAULTS.half_height)
 #: the solver's default stored window (x0, x1, y0, y1) in D (`envs.flow.cfd.generate.RecordingPlan.window`)
 DEFAULT_WINDOW = (-2.5, 14.5, -6.5, 6.5)
 #: the solver's speed on one core in million lattice updates a second: the median of the generations committed in
-#: results/reynolds/generate_*.log (34-63 MLUPS on the project's 2-core machine, one thread each)
+#: results/reynolds/generate_*.log (34-63 MLUPS on the project's 2-core machine, one thread each), and the slowest
 MLUPS_ONE_CORE = 43.0
+MLUPS_SLOWEST = 34.0
 #: how long (D/U∞) the committed generations simulated before their wake was periodic and recorded: 79-175
 SIMULATED_TIME = (80.0, 175.0)
 
@@ -116,11 +117,13 @@ class WakeSpec:
                 *(["--threads", str(threads)] if threads else [])]
 
     def expected_minutes(self) -> tuple[float, float]:
-        """(low, high) wall minutes of its generation on one core: its lattice over `SIMULATED_TIME` at
-        `MLUPS_ONE_CORE` (more threads are faster, though not in proportion: the solver is memory-bound)."""
+        """(low, high) wall minutes of its generation on one core: its lattice over the shortest of `SIMULATED_TIME`
+        at `MLUPS_ONE_CORE`, over the longest at `MLUPS_SLOWEST` (more threads are faster, though not in
+        proportion: the solver is memory-bound)."""
         cfg = self.config()
-        per_unit = cfg.nx * cfg.ny / cfg.dt / (MLUPS_ONE_CORE * 1e6)  # seconds per D/U∞
-        return tuple(per_unit * t / 60 for t in SIMULATED_TIME)
+        updates = cfg.nx * cfg.ny / cfg.dt  # lattice updates per D/U∞
+        lo, hi = SIMULATED_TIME
+        return updates * lo / (MLUPS_ONE_CORE * 1e6) / 60, updates * hi / (MLUPS_SLOWEST * 1e6) / 60
 
 
 def wake_cache() -> Path:

@@ -53,6 +53,7 @@ from .wake_names import (
     DEFAULT_DOMAIN,
     DEFAULT_WINDOW,
     MLUPS_ONE_CORE,
+    MLUPS_SLOWEST,
     SHIPPED,
     SIMULATED_TIME,
     WakeSpec,
@@ -131,8 +132,8 @@ def ensure_wake_file(wake: WakeSpec | str, cache: str | Path | None = None, thre
         resumes = path.with_suffix(".ckpt").exists()
         if not quiet:
             print(f"the wake {spec.name} is not in {path.parent}: generating it with our solver, about "
-                  f"{lo:.0f}-{hi:.0f} min on one core ({MLUPS_ONE_CORE:.0f} MLUPS, its measured speed; "
-                  f"{SIMULATED_TIME[0]:.0f}-{SIMULATED_TIME[1]:.0f} D/U∞ of simulation), "
+                  f"{lo:.0f}-{hi:.0f} min on one core ({SIMULATED_TIME[0]:.0f}-{SIMULATED_TIME[1]:.0f} D/U∞ of "
+                  f"simulation at {MLUPS_SLOWEST:.0f}-{MLUPS_ONE_CORE:.0f} MLUPS, its measured speed a core), "
                   + ("resuming from its checkpoint" if resumes else f"resumable from {path.with_suffix('.ckpt')}")
                   + f" if interrupted:\n    {shown}", file=sys.stderr, flush=True)
         package_root = str(Path(__file__).resolve().parents[2])  # so the solver's process imports this envs
