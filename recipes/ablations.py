@@ -122,14 +122,17 @@ def main(argv: list[str] | None = None) -> int:
     keys = ["name", "swimmer", "task", "what", "runs", "success_mean_percent", "success_std_percent",
             "baseline_mean_percent", "baseline_std_percent", "difference_in_baseline_std",
             "published_mean_percent", "difference_in_published_std", "gap_share",
-            "peak_to_final_drop_points", "baseline_peak_to_final_drop_points"]
+            "peak_to_final_drop_points", "baseline_peak_to_final_drop_points", "exit_percent", "timeout_percent",
+            "training_episode_length", "baseline_exit_percent", "baseline_timeout_percent",
+            "baseline_training_episode_length"]
     with open(out / "ablations.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
     print("| ablation | what changed | ours (5 seeds) | baseline | difference (baseline std) | against published "
-          "(published std) | share of the gap closed | fall from peak (points, ours / baseline) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "(published std) | share of the gap closed | fall from peak (points, ours / baseline) | exits / timeouts "
+          "| training episode length |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         diff = "n/a" if r["difference_in_baseline_std"] is None else f"{r['difference_in_baseline_std']:+.1f}"
         pub = "n/a" if r["difference_in_published_std"] is None else f"{r['difference_in_published_std']:+.1f}"
@@ -139,7 +142,9 @@ def main(argv: list[str] | None = None) -> int:
         seeds = "" if r["runs"] == 5 else f" ({r['runs']} seeds so far)"  # a row trained a few seeds a sitting
         print(f"| {r['name']} | {r['what']} | {r['success_mean_percent']:.1f} ± {r['success_std_percent'] or 0:.1f} %"
               f"{seeds} | {r['baseline_mean_percent']:.1f} ± {r['baseline_std_percent'] or 0:.1f} % | {diff} "
-              f"| {pub} | {gap} | {fall} |")
+              f"| {pub} | {gap} | {fall} | " + ("n/a" if r["exit_percent"] is None else
+                                                f"{r['exit_percent']:.0f} / {r['timeout_percent']:.0f} %")
+              + " | " + ("n/a |" if r["training_episode_length"] is None else f"{r['training_episode_length']:.0f} |"))
     print(f"wrote {out}/ablations.csv, summary.json, figures/ablation_curves.png")
     return 0
 

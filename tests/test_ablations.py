@@ -18,13 +18,17 @@ def _recipe(*args: str) -> subprocess.CompletedProcess:
                           text=True, timeout=120)
 
 
-def _study(folder: Path, swimmer: str, successes: list[float]) -> None:
+def _study(folder: Path, swimmer: str, successes: list[float], timeouts: float = 0.0, length: int = 50) -> None:
+    """A study's runs.csv (final success, exits, timeouts; 1,000 training episodes of `length` steps a seed) and its
+    periodic evaluations."""
     folder.mkdir(parents=True)
     with open(folder / "runs.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["swimmer", "seed", "success_rate"])
-        w.writerows([swimmer, i, s] for i, s in enumerate(successes))
-        w.writerow(["velocity", 0, 1.0])  # another swimmer's row is not read
+        w.writerow(["swimmer", "seed", "success_rate", "exit", "collision", "timeout", "training_episodes",
+                    "transitions"])
+        w.writerows([swimmer, i, s, 1 - s - timeouts, 0, timeouts, 1000, 1000 * (length + i)]
+                    for i, s in enumerate(successes))
+        w.writerow(["velocity", 0, 1.0, 0, 0, 0, 1000, 9999])  # another swimmer's row is not read
     with open(folder / "periodic_evaluations.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["run", "training_episode", "eval_success_rate"])
@@ -34,9 +38,13 @@ def _study(folder: Path, swimmer: str, successes: list[float]) -> None:
 
 def test_the_table_compares_with_the_baseline_in_its_std(tmp_path):
     _study(tmp_path / "study_published", "flow_blind", [0.10, 0.20, 0.30])
-    _study(tmp_path / "ablations" / "flow_blind_paper", "flow_blind", [0.40, 0.40, 0.40])
+    _study(tmp_path / "ablations" / "flow_blind_paper", "flow_blind", [0.40, 0.40, 0.40], timeouts=0.25, length=300)
     row = compare(ABLATIONS["flow_blind_paper"], tmp_path / "ablations" / "flow_blind_paper",
                   tmp_path / "study_published")
+    # how the episodes end: the final evaluations' exits and timeouts, the training episodes' mean length
+    assert row["exit_percent"] == pytest.approx(35.0) and row["timeout_percent"] == pytest.approx(25.0)
+    assert row["training_episode_length"] == pytest.approx(301.0)  # 300, 301, 302 steps for seeds 0-2
+    assert row["baseline_timeout_percent"] == 0.0 and row["baseline_training_episode_length"] == pytest.approx(51.0)
     assert row["baseline_mean_percent"] == pytest.approx(20.0) and row["baseline_std_percent"] == pytest.approx(10.0)
     assert row["success_mean_percent"] == pytest.approx(40.0)
     assert row["difference_in_baseline_std"] == pytest.approx(2.0)
@@ -47,6 +55,7 @@ def test_the_table_compares_with_the_baseline_in_its_std(tmp_path):
     done = _recipe("table", "--results", str(tmp_path))
     assert done.returncode == 0, done.stderr[-2000:]
     assert "| flow_blind_paper |" in done.stdout and "| +2.0 | +0.1 | +103 % |" in done.stdout
+    assert "| 35 / 25 % | 301 |" in done.stdout
     out = tmp_path / "ablations"
     rows = list(csv.DictReader(open(out / "ablations.csv")))
     assert [r["name"] for r in rows] == ["flow_blind_paper"]  # only the finished ablation

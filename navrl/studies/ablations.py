@@ -19,7 +19,7 @@ from .published_results import published_for
 from .records import record_path
 from .study import mean_std
 
-__all__ = ["ABLATIONS", "Ablation", "WAKE_SHARE_RE", "ablation_status", "compare", "evaluate_ablation",
+__all__ = ["ABLATIONS", "Ablation", "WAKE_SHARE_RE", "ablation_status", "compare", "episode_ends", "evaluate_ablation",
            "evaluation_curves", "peak_drop", "read_runs", "wake_share"]
 
 
@@ -260,13 +260,33 @@ def compare(ablation: Ablation, folder: Path, baseline: Path) -> dict:
     gap_share = (m - bm) / (pm - bm) if pm is not None and math.fabs(pm - bm) > max(2 * ps, bs or 0.0) else None
     drop, base_drop = peak_drop(evaluation_curves(folder, ablation.swimmer)), peak_drop(
         evaluation_curves(baseline, ablation.swimmer))
+    ends = episode_ends(read_runs(folder, ablation.swimmer))
+    base_ends = episode_ends(read_runs(baseline, ablation.swimmer))
     return {"name": ablation.name, "swimmer": ablation.swimmer, "task": ablation.task, "what": ablation.what,
             "runs": len(ours), "success_mean_percent": m, "success_std_percent": s, "baseline_mean_percent": bm,
             "baseline_std_percent": bs, "difference_in_baseline_std": diff,
             "published_mean_percent": pm, "difference_in_published_std": vs_published, "gap_share": gap_share,
             "per_seed_percent": ours, "baseline_per_seed_percent": base,
             "beyond_two_std": diff is not None and math.fabs(diff) > 2,
-            "peak_to_final_drop_points": drop, "baseline_peak_to_final_drop_points": base_drop}
+            "peak_to_final_drop_points": drop, "baseline_peak_to_final_drop_points": base_drop,
+            **ends, **{f"baseline_{k}": v for k, v in base_ends.items()}}
+
+
+def episode_ends(rows: list[dict]) -> dict:
+    """How a row's episodes end, over its seeds: the final evaluation's exits and timeouts (mean percent) and the
+    mean length of the training episodes (transitions / episodes, mean over seeds; None for an evaluation-only
+    ablation, whose rows record no training)."""
+    def mean(values: list[float]) -> float | None:
+        return sum(values) / len(values) if values else None
+
+    def given(row: dict, key: str) -> bool:
+        return row.get(key) not in (None, "")
+
+    lengths = [float(r["transitions"]) / float(r["training_episodes"]) for r in rows
+               if given(r, "transitions") and given(r, "training_episodes") and float(r["training_episodes"]) > 0]
+    return {"exit_percent": mean([100 * float(r["exit"]) for r in rows if given(r, "exit")]),
+            "timeout_percent": mean([100 * float(r["timeout"]) for r in rows if given(r, "timeout")]),
+            "training_episode_length": mean(lengths)}
 
 
 def peak_drop(curves: dict[str, list[tuple[int, float]]]) -> float | None:
