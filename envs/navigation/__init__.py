@@ -4,7 +4,16 @@ from .config import ARRIVAL_RULES, TASKS, NavigationConfig, task_name, task_numb
 from .dynamics import COLLISION, EXIT, FAILURE_NAMES, NONE, SUCCESS, TIMEOUT, Outcome
 from .env import INFO_KEYS, NavigationEnv
 from .gym_env import NavigationGymEnv
-from .sensors import FlowProbe, RelativePosition, Sensor, SensorReading, register_sensor_set, sensor_set_names
+from .sensors import (
+    FlowProbe,
+    PreviousFix,
+    RelativePosition,
+    Sensor,
+    SensorReading,
+    register_sensor_set,
+    sensor_set_names,
+    track_flow_estimate,
+)
 from .swimmers import SwimmerBatch
 
 __all__ = [
@@ -26,10 +35,12 @@ __all__ = [
     "NavigationEnv",
     "FlowProbe",
     "NavigationConfig",
+    "PreviousFix",
     "RelativePosition",
     "Sensor",
     "SensorReading",
     "SwimmerBatch",
     "register_sensor_set",
     "sensor_set_names",
+    "track_flow_estimate",
 ]

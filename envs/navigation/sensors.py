@@ -31,6 +31,11 @@ class SensorReading:
     channels: tuple[str, ...]  # order of the columns below
     samples: torch.Tensor  # (n, C) flow channels at (X_n, t_n)
     previous_samples: torch.Tensor | None  # (n, C) at (X_{n-1}, t_{n-1}); at n = 0 at (X_0, t_0 − Δt)
+    #: the swimmer's own track, kept for sensors with ``uses_track``: X_{n−1} (the start at n = 0), the heading
+    #: θ_{n−1} it swam last (undefined at n = 0) and the steps n taken in the episode
+    previous_position: torch.Tensor | None = None  # (n, 2)
+    previous_heading: torch.Tensor | None = None  # (n,)
+    steps: torch.Tensor | None = None  # (n,)
     _columns: dict = field(default_factory=dict, repr=False)
 
     def _index(self, channels: tuple[str, ...]) -> torch.Tensor:
@@ -69,11 +74,13 @@ class Sensor:
         uses_previous: bool = False,
         noise: float = 0.0,
         labels: Sequence[str] | None = None,
+        uses_track: bool = False,
     ) -> None:
         if dim < 1:
             raise ValueError("a sensor must produce at least one value")
         self.name, self.dim, self.channels = name, dim, tuple(channels)
         self.uses_previous, self.noise = uses_previous, _check_noise(noise, dim, name)
+        self.uses_track = uses_track  # reads the reading's previous position, heading and step count
         self.labels = tuple(labels) if labels is not None else tuple(f"{name}[{i}]" for i in range(dim))
 
     @property
@@ -141,6 +148,42 @@ class FlowProbe(Sensor):
         return reading.previous(self.channels) if self.previous else reading.current(self.channels)
 
 
+class PreviousFix(Sensor):
+    """The swimmer's memory of its last step: the previous fix Δx, Δy = X_target − X_{n−1} and the heading it swam
+    from there, (cos θ_{n−1}, sin θ_{n−1}).  With the current fix (`RelativePosition`) that is its own track, from
+    which the forward-Euler step X_n = X_{n−1} + Δt (U_swim e(θ_{n−1}) + u(X_{n−1}, t_{n−1})) gives the flow it
+    crossed exactly:  u(X_{n−1}, t_{n−1}) = (Δ_{n−1} − Δ_n) / Δt − U_swim e(θ_{n−1})  (`track_flow_estimate`).
+
+    At n = 0 there is no previous step: the previous fix is the start and the heading's (cos, sin) is (0, 0), so that
+    the estimate is exactly 0 there (the swimmer knows it has not moved yet).  ``noise`` (in D) applies to the fix,
+    drawn afresh each step (as every sensor's); the heading is the swimmer's own command and stays exact."""
+
+    def __init__(self, noise: float = 0.0) -> None:
+        noise = (noise, noise, 0.0, 0.0) if isinstance(noise, int | float) else noise
+        super().__init__("previous_fix", 4, noise=noise, labels=("dx_prev", "dy_prev", "cos_prev", "sin_prev"),
+                         uses_track=True)
+
+    def read(self, reading: SensorReading) -> torch.Tensor:
+        if reading.previous_position is None or reading.previous_heading is None or reading.steps is None:
+            raise RuntimeError("the track was not kept: the sensor must declare uses_track=True")
+        moved = (reading.steps > 0).to(reading.position.dtype).unsqueeze(-1)
+        heading = reading.previous_heading.unsqueeze(-1)
+        return torch.cat([reading.target - reading.previous_position,
+                          moved * torch.cat([heading.cos(), heading.sin()], -1)], -1)
+
+    def with_noise(self, noise: float | Sequence[float]) -> Sensor:
+        """A copy with noise ``noise`` (D) on the previous fix; the heading stays exact."""
+        return super().with_noise((noise, noise, 0.0, 0.0) if isinstance(noise, int | float) else noise)
+
+
+def track_flow_estimate(observation: torch.Tensor, dt: float, swim_speed: float) -> torch.Tensor:
+    """The flow velocity at the previous position, (u, v)(X_{n−1}, t_{n−1}), read off a ``track`` observation
+    (its first six columns: Δx, Δy, Δx_prev, Δy_prev, cos θ_{n−1}, sin θ_{n−1}); 0 at n = 0.  What a glider does with
+    two GPS fixes and its dead reckoning."""
+    fix, previous, heading = observation[..., 0:2], observation[..., 2:4], observation[..., 4:6]
+    return (previous - fix) / dt - swim_speed * heading
+
+
 _SENSOR_SETS: dict[str, list[Sensor]] = {}
 
 
@@ -202,3 +245,7 @@ register_sensor_set(
 )
 register_sensor_set("vorticity_only_now", [RelativePosition(), FlowProbe(("omega",))])
 register_sensor_set("pressure", [RelativePosition(), FlowProbe(("p",))])
+# memory instead of a flow sensor: the last fix and heading (the flow they imply: `track_flow_estimate`)
+register_sensor_set("track", [RelativePosition(), PreviousFix()])
+register_sensor_set("track_vorticity", [RelativePosition(), PreviousFix(), FlowProbe(("omega",)),
+                                        FlowProbe(("omega",), previous=True)])

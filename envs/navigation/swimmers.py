@@ -49,6 +49,7 @@ class SwimmerBatch:
                 self.flow.channel_index(c)  # raises a clear KeyError if a sensor needs a channel not loaded
         self._iu, self._iv = self.flow.channel_index("u"), self.flow.channel_index("v")
         self.keeps_previous = any(s.uses_previous for s in self.sensors)
+        self.keeps_track = any(getattr(s, "uses_track", False) for s in self.sensors)
         self.obs_dim = sum(s.dim for s in self.sensors)
         self.labels = [lab for s in self.sensors for lab in s.labels]
         #: each sensor's noise std (a number, a per-output tensor, or None without noise), built once
@@ -67,6 +68,8 @@ class SwimmerBatch:
         self.distance = z(n)
         self.samples = z(n, len(self.flow.channels))
         self.previous_samples = z(n, len(self.flow.channels)) if self.keeps_previous else None
+        self.previous_position = z(n, 2) if self.keeps_track else None  # X_{n-1}; the start at n = 0
+        self.previous_heading = z(n) if self.keeps_track else None  # θ_{n-1}; 0 (unused) at n = 0
         self.terminated = torch.ones(n, dtype=torch.bool, device=self.device)
         self.truncated = torch.zeros(n, dtype=torch.bool, device=self.device)
         self.success = torch.zeros(n, dtype=torch.bool, device=self.device)
@@ -134,6 +137,9 @@ class SwimmerBatch:
         self.samples = put(self.samples, self._sample(start[:, 0], start[:, 1], t0, idx))
         if self.previous_samples is not None:
             self.previous_samples = put(self.previous_samples, self._sample(start[:, 0], start[:, 1], t0 - cfg.dt, idx))
+        if self.previous_position is not None:
+            self.previous_position = put(self.previous_position, start)
+            self.previous_heading = put(self.previous_heading, torch.zeros(k, device=self.device))
 
     def _sample(self, x: torch.Tensor, y: torch.Tensor, t: torch.Tensor, rows: torch.Tensor | None = None
                 ) -> torch.Tensor:
@@ -177,6 +183,10 @@ class SwimmerBatch:
         if self.previous_samples is not None:
             self.previous_samples = torch.where(active.unsqueeze(-1), self.samples, self.previous_samples)
         self.samples = torch.where(active.unsqueeze(-1), new_samples, self.samples)
+        if self.previous_position is not None:
+            self.previous_position = torch.where(active.unsqueeze(-1), self.position, self.previous_position)
+            self.previous_heading = torch.where(active, heading.to(self.previous_heading.dtype),
+                                                self.previous_heading)
         self.position = new_pos
         self.steps = steps
         self.distance = torch.where(active, dist, self.distance)
@@ -191,7 +201,8 @@ class SwimmerBatch:
     def observe(self) -> torch.Tensor:
         """The sensor set's (n, obs_dim) observation of the current state, noise included."""
         reading = SensorReading(
-            self.position, self.target, self.time, self.flow.channels, self.samples, self.previous_samples
+            self.position, self.target, self.time, self.flow.channels, self.samples, self.previous_samples,
+            self.previous_position, self.previous_heading, self.steps,
         )
         parts = []
         for s, std in zip(self.sensors, self._noise_std, strict=True):
@@ -220,6 +231,9 @@ class SwimmerBatch:
         state = {k: getattr(self, k).clone() for k in names}
         if self.previous_samples is not None:
             state["previous_samples"] = self.previous_samples.clone()
+        if self.previous_position is not None:
+            state["previous_position"] = self.previous_position.clone()
+            state["previous_heading"] = self.previous_heading.clone()
         if self.which is not None:
             state["which"] = self.which.clone()
         state["generator"] = self.generator.get_state()
