@@ -101,3 +101,45 @@ def test_trains_resumes_after_sigkill_exports_and_evaluates(tmp_path, algorithm)
     with pytest.raises(ResumeMismatch, match=f"trained by {algorithm}"):
         train(VRACERConfig(out_dir=str(tmp_path), name="r", sensors="velocity", task="published", resume=True,
                             episodes=10_000, workers=0, progress=False, compile=False))
+
+
+def test_each_learner_has_its_own_default_run_directory():
+    """`train_velocity.py`, then `train_sac.py` and `train_ppo.py` with the same sensors and seed write three runs
+    (V-RACER's name stays the one the studies and results use)."""
+    import importlib.util
+
+    from navrl.experiment.config import VRACERConfig
+
+    def config(algorithm: str):
+        path = ROOT / "recipes" / algorithm / f"{algorithm}_factories.py"
+        spec = importlib.util.spec_from_file_location(f"{algorithm}_factories_for_names", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # a dataclass's module must be importable by name
+        spec.loader.exec_module(module)
+        return getattr(module, f"{algorithm.upper()}Config")
+
+    sac, ppo = config("sac"), config("ppo")
+    assert VRACERConfig(sensors="velocity", seed=0).run_name == "velocity_seed0"
+    assert sac(sensors="velocity", seed=0).run_name == "sac_velocity_seed0"
+    assert ppo(sensors="flow_blind", seed=2).run_name == "ppo_flow_blind_seed2"
+    assert sac(sensors="velocity", name="mine").run_name == "mine"
+
+
+@pytest.mark.parametrize("algorithm", ["sac", "ppo"])
+def test_the_progress_bar_values_warn_nothing(algorithm, monkeypatch):
+    """The bar's values are read every few seconds: SAC's alpha came from a parameter that requires grad, and
+    ``float()`` of it warned ("Converting a tensor with requires_grad=True to a scalar") on every update."""
+    import importlib
+    import warnings
+
+    from envs.navigation import task_preset
+
+    monkeypatch.syspath_prepend(str(ROOT / "recipes" / algorithm))
+    recipe = importlib.import_module(f"train_{algorithm}")
+    config = getattr(importlib.import_module(f"{algorithm}_factories"), f"{algorithm.upper()}Config")
+    learner = getattr(recipe, f"{algorithm.upper()}Learner")(config(hidden=(8,), envs_per_worker=4),
+                                                             task_preset("published"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        values = learner.progress()
+    assert values["steps"] == "0" and len(values) == 2

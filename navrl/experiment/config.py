@@ -74,7 +74,9 @@ class RunConfig:
     final_eval_episodes: int = field(default=2500, metadata={"help": "episodes of the final evaluation"})
     checkpoint_every: int = field(default=1000, metadata={"help": "episodes between checkpoints"})
     out_dir: str = field(default="runs", metadata={"help": "where runs are written"})
-    name: str = field(default="", metadata={"help": "run name (default: <sensors>_seed<seed>)"})
+    name: str = field(default="", metadata={"help": "run name (default: <sensors>_seed<seed> for V-RACER, "
+                                                    "<learner>_<sensors>_seed<seed> for the other learners, e.g. "
+                                                    "sac_velocity_seed0)"})
     resume: bool = field(default=False, metadata={"help": "continue the run in <out_dir>/<name> from its checkpoint"})
     device: str = field(default="cpu", metadata={"help": "learner device (cpu or cuda)"})
     threads: int = field(default=2, metadata={"help": "torch threads of the learner (at most the machine's cores; "
@@ -85,7 +87,13 @@ class RunConfig:
 
     @property
     def run_name(self) -> str:
-        return self.name or f"{self.sensors}_seed{self.seed}"
+        """``--name``, or ``<sensors>_seed<seed>`` for V-RACER and ``<learner>_<sensors>_seed<seed>`` for any other
+        learner: a SAC or PPO run beside V-RACER's of the same swimmer and seed gets its own directory (V-RACER's
+        name is the one every study, result and document already uses)."""
+        if self.name:
+            return self.name
+        prefix = f"{self.algorithm}_" if self.algorithm not in ("", "vracer") else ""
+        return f"{prefix}{self.sensors}_seed{self.seed}"
 
     @property
     def algorithm(self) -> str:
@@ -144,7 +152,12 @@ class VRACERConfig(RunConfig):
     hidden: tuple[int, ...] = field(default=(128, 128), metadata={"help": "hidden layer widths"})
     activation: str = field(default="softsign", metadata={"help": "softsign (paper era) or tanh"})
     init_std: float = field(default=math.sqrt(0.2), metadata={"help": "initial policy std"})
-    compile: bool = field(default=True, metadata={"help": "torch.compile the loss and memory kernels (faster steps)"})
+    compile: bool = field(default=True, metadata={
+        "help": "torch.compile the learner: on the CPU each gradient step, from the minibatch gather to the memory "
+                "update, is one compiled graph, several steps a graph (navrl.vracer.fused_step.FusedVRACERStep); "
+                "the first run on a machine compiles for about a minute, later runs read the compile cache; on other "
+                "devices, and for stacked runs, the loss and memory kernels are compiled. --no-compile: eager steps "
+                "(slower)"})
 
     def net_kwargs(self) -> dict:
         return {"hidden": tuple(self.hidden), "activation": self.activation, "init_scale": self.init_std}

@@ -3,7 +3,7 @@
     python recipes/ppo/train_ppo.py --sensors velocity --task published           # 20,000 episodes
     python recipes/ppo/train_ppo.py --sensors flow_blind --episodes 4000 --seed 1
     python recipes/ppo/train_ppo.py --resume                                       # after a kill
-    python recipes/evaluate.py runs/velocity_seed0/policy.pt                      # like any policy
+    python recipes/evaluate.py runs/ppo_velocity_seed0/policy.pt                  # like any policy
 
 The story: an actor (squashed Gaussian heading, state-independent scale) and a critic, TorchRL's GAE and
 `ClipPPOLoss`, one Adam — built in `ppo_factories.py` — and `PPOLearner.update`, the whole algorithm per

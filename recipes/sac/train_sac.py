@@ -3,7 +3,7 @@
     python recipes/sac/train_sac.py --sensors velocity --task published           # 20,000 episodes
     python recipes/sac/train_sac.py --sensors flow_blind --episodes 4000 --seed 1
     python recipes/sac/train_sac.py --resume                                       # after a kill
-    python recipes/evaluate.py runs/velocity_seed0/policy.pt                      # like any policy
+    python recipes/evaluate.py runs/sac_velocity_seed0/policy.pt                  # like any policy
 
 The story: an actor (squashed Gaussian heading) and two Q nets, TorchRL's `SACLoss` with its Polyak target
 update, a uniform replay memory, one Adam — built in `sac_factories.py` — and `SACLearner.update`, which is the
@@ -89,7 +89,8 @@ class SACLearner:
         return out
 
     def progress(self) -> dict[str, str]:
-        return {"steps": str(self.steps_done), "alpha": f"{float(self.loss.log_alpha.exp()):.3f}"}
+        # log alpha is a parameter (it requires grad): detached, so that float() does not warn on every update
+        return {"steps": str(self.steps_done), "alpha": f"{float(self.loss.log_alpha.detach().exp()):.3f}"}
 
     # -- checkpoints ------------------------------------------------------------------------------------------
     def policy_payload(self) -> dict:
