@@ -34,6 +34,7 @@ from navrl.experiment.config import VRACERConfig, task_of
 from navrl.experiment.factories import make_vracer_learner
 from navrl.experiment.single_run import train
 from navrl.experiment.stacked_runs import StackedVRACERGroup, check_stackable, train_many
+from navrl.vracer.learner import NonFiniteError
 from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.networks import ActorCriticNet
 from navrl.vracer.stacked_adam import StackedAdam
@@ -168,6 +169,28 @@ def test_a_stacked_run_learns_only_with_its_stack():
         assert group.live == {1}
     finally:
         group.close()
+
+
+def test_a_non_finite_stacked_step_suggests_what_stacked_runs_accept():
+    """Stacked runs refuse ``--on-nonfinite skip`` (`check_stackable`), so their non-finite error must not offer it
+    as a flag for the same command: it names the run and says to lower the learning rate or train that run alone."""
+    configs = [VRACERConfig(sensors="velocity", seed=s, episodes=10, out_dir="unused", **TINY) for s in (0, 1)]
+    with pytest.raises(ValueError, match="train a run alone"):
+        check_stackable([dataclasses.replace(c, on_nonfinite="skip") for c in configs])
+    group = StackedVRACERGroup(configs, task_of(configs[0]))
+    try:
+        for p in group.stack.parameters():
+            p.grad = torch.zeros_like(p)
+        with pytest.raises(NonFiniteError) as info:
+            group.learner._non_finite((0, 1), torch.tensor([0.0, float("nan")]), None)
+    finally:
+        group.close()
+    message = str(info.value)
+    assert info.value.stacked and "non-finite loss at gradient step 0 of velocity_seed1" in message
+    assert "cannot skip one run's minibatch" in message and "--set lr=" in message
+    assert "train that run alone with --on-nonfinite skip" in message
+    single = str(NonFiniteError("gradient", 7))
+    assert "--on-nonfinite skip to skip such minibatches" in single and "alone" not in single
 
 
 def test_a_resumed_run_drops_the_episodes_in_flight(tmp_path):

@@ -27,20 +27,34 @@ from navrl.vracer.loss import VRACERLoss
 from navrl.vracer.refer import annealed
 from navrl.vracer.replay import ReFERReplayBuffer
 
-__all__ = ["NON_FINITE_ACTIONS", "NonFiniteError", "VRACERTrainer", "all_finite", "evaluate_policy",
-           "gradient_steps_owed", "learner_state_dict", "observe_batch", "step_diagnostics"]
+__all__ = ["NON_FINITE_ACTIONS", "NON_FINITE_ADVICE", "NonFiniteError", "VRACERTrainer", "all_finite",
+           "evaluate_policy", "gradient_steps_owed", "learner_state_dict", "observe_batch", "step_diagnostics"]
 
 #: what a step does with a non-finite loss or gradient: raise `NonFiniteError`, or skip the step and count it
 NON_FINITE_ACTIONS = ("stop", "skip")
 
 
-class NonFiniteError(FloatingPointError):
-    """A gradient step met a non-finite loss, gradient or weight; nothing non-finite was applied or saved."""
+#: what to try after a non-finite step of a single run, and of stacked runs (which step together: one run's
+#: minibatch cannot be skipped, and they refuse ``--on-nonfinite skip``)
+NON_FINITE_ADVICE = {
+    "single": "a lower --lr, or --on-nonfinite skip to skip such minibatches and count them",
+    "stacked": "stacked runs step together and cannot skip one run's minibatch: rerun with a lower learning rate "
+               "(reproduce.py --set lr=...), or train that run alone with --on-nonfinite skip "
+               "(recipes/train_<sensors>.py --seed <its seed> --on-nonfinite skip)",
+}
 
-    def __init__(self, quantity: str, step: int, where: str = ""):
-        self.quantity, self.step = quantity, int(step)
-        super().__init__(f"non-finite {quantity} at gradient step {step:,}{where}: the step was not applied (a "
-                         "lower --lr, or --on-nonfinite skip to skip such minibatches and count them)")
+
+class NonFiniteError(FloatingPointError):
+    """A gradient step met a non-finite loss, gradient or weight; nothing non-finite was applied or saved.
+
+    ``stacked``: the step was stacked runs' (`navrl.vracer.stacked_learner.StackedVRACER`), for which the message
+    suggests what works for them (`NON_FINITE_ADVICE`)."""
+
+    def __init__(self, quantity: str, step: int, where: str = "", stacked: bool = False):
+        self.quantity, self.step, self.stacked = quantity, int(step), bool(stacked)
+        advice = NON_FINITE_ADVICE["stacked" if stacked else "single"]
+        super().__init__(f"non-finite {quantity} at gradient step {step:,}{where}: the step was not applied "
+                         f"({advice})")
 
 
 def all_finite(tensors) -> bool:

@@ -146,4 +146,4 @@ class StackedVRACER:
         bad = bad_loss or bad_grad
         step = self.buffers[bad[0]].gradient_steps if bad else 0
         raise NonFiniteError("loss" if bad_loss else "gradient", step,
-                             f" of {', '.join(self.names[k] for k in bad) or 'a stacked run'}")
+                             f" of {', '.join(self.names[k] for k in bad) or 'a stacked run'}", stacked=True)
