@@ -6,12 +6,35 @@
 * `navrl.planning` — the time-optimal (Hamilton-Jacobi) yardstick;
 * `navrl.backends` — Ray collectors and sweeps.
 
-The algorithm's pieces are re-exported here: ``from navrl import ReFERReplayBuffer, VRACERLoss``.
+The algorithm's pieces are re-exported here: ``from navrl import ReFERReplayBuffer, VRACERLoss``, lazily (PEP
+562): importing a subpackage (the run layer ``navrl.experiment.run``, the planner, what SAC and PPO runs use) does
+not import V-RACER; the first of these names asked of ``navrl`` itself does.
 """
 
-from . import vracer as _vracer
-from .vracer import *  # noqa: F403 - the algorithm's public names, listed once in navrl.vracer
+from __future__ import annotations
+
+import importlib
+import importlib.util
 
 __version__ = "0.1.0"
 
-__all__ = list(_vracer.__all__)
+
+def __getattr__(name: str):
+    """The algorithm's public names (listed once, in `navrl.vracer`), imported on first use."""
+    if name.startswith("__") and name != "__all__":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    if importlib.util.find_spec(f"{__name__}.{name}") is not None:  # ``navrl.experiment`` before its import
+        return importlib.import_module(f"{__name__}.{name}")
+    from . import vracer
+
+    if name == "__all__":
+        return list(vracer.__all__)
+    if name in vracer.__all__:
+        return getattr(vracer, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    from . import vracer
+
+    return sorted({*globals(), *vracer.__all__})

@@ -130,6 +130,24 @@ def test_a_training_run_imports_neither_the_planner_nor_the_studies():
     assert done.stdout.strip() == "[]", done.stdout
 
 
+def test_the_run_layer_imports_no_algorithm():
+    """`navrl.experiment.run` (a run's directory, logger, schedule, outputs) knows no algorithm: importing it in a
+    fresh interpreter imports no `navrl.vracer` module (it once reached eight through `finished_episodes`, which
+    lived with V-RACER's factories, and `navrl` itself imported V-RACER eagerly)."""
+    code = ("import sys, navrl.experiment.run\n"
+            "print(sorted(m for m in sys.modules if m == 'navrl.vracer' or m.startswith('navrl.vracer.')))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip() == "[]", done.stdout
+    # the algorithm is still one name away, from navrl itself (PEP 562) and from its old home
+    code = ("import navrl, sys\nfrom navrl import VRACERLoss\n"
+            "from navrl.experiment.factories import finished_episodes\n"
+            "from navrl.experiment.monitor import finished_episodes as f\n"
+            "assert f is finished_episodes and 'navrl.vracer.loss' in sys.modules and 'VRACERLoss' in navrl.__all__")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
 def test_the_cycle_check_finds_a_cycle():
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None

@@ -10,7 +10,6 @@ import os
 from functools import partial
 
 import torch
-from tensordict import TensorDictBase
 from torchrl.envs import RewardSum, TransformedEnv
 
 from envs.navigation import NavigationConfig, NavigationEnv
@@ -23,6 +22,7 @@ from navrl.vracer.replay import ReFERReplayBuffer
 
 from .config import RunConfig, VRACERConfig, task_of
 from .learner import VRACERLearner
+from .monitor import finished_episodes  # re-exported (its old home); the run layer reads it from monitor
 
 __all__ = ["check_backend", "finished_episodes", "make_buffer", "make_collector", "make_env", "make_learner",
            "make_network", "make_vracer_learner", "observation_dim"]
@@ -136,13 +136,3 @@ def make_collector(cfg: RunConfig, policy, seed: int):
                    num_threads=torch.get_num_threads(), num_sub_threads=1, **kwargs)
 
     return LocalCollectorGroup(build, max_restarts=cfg.max_restarts, name=cfg.run_name)
-
-
-def finished_episodes(data: TensorDictBase) -> dict[str, torch.Tensor]:
-    """Return, success, outcome and trip time of the episodes that ended in a collected batch."""
-    done = data.get(("next", "done")).reshape(-1)
-    nxt = data.get("next")
-    pick = lambda key: nxt.get(key).reshape(-1)[done]  # noqa: E731
-    return {"returns": pick("episode_reward"), "success": pick("success"), "failure": pick("failure"),
-            "trip_time": pick("trip_time")}
-

@@ -12,9 +12,21 @@ from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 
 import torch
+from tensordict import TensorDictBase
 from torchrl.record.loggers import TensorboardLogger
 
 from envs.navigation import FAILURE_NAMES
+
+
+def finished_episodes(data: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Return, success, outcome and trip time of the episodes that ended in a collected batch (what
+    `EpisodeRecord.add` takes).  Here, beside the record, and not with the learners' factories: the run layer
+    (`navrl.experiment.run`) reads it and must not import an algorithm."""
+    done = data.get(("next", "done")).reshape(-1)
+    nxt = data.get("next")
+    pick = lambda key: nxt.get(key).reshape(-1)[done]  # noqa: E731
+    return {"returns": pick("episode_reward"), "success": pick("success"), "failure": pick("failure"),
+            "trip_time": pick("trip_time")}
 
 
 class ResumableTensorboardLogger(TensorboardLogger):
