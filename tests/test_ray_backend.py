@@ -109,6 +109,41 @@ def test_worker_tags_make_trajectory_ids_unique():
     assert len(union) == sum(len(v) for v in tagged.values()), "no id shared by two workers or generations"
 
 
+def test_the_driver_says_what_it_waits_for_while_the_workers_start(monkeypatch, capsys):
+    """Between Ray's "Started a local Ray instance" and the first progress bar the workers start and join the weight
+    sync, minutes on a busy machine: the group says so, with the longest wait (--ray-connect-timeout), and when they
+    joined.  Ray itself is faked: what is checked is the group's own lines."""
+    from types import SimpleNamespace
+
+    from navrl.backends import ray_collectors
+
+    class FakeRuntime:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def start(self):
+            return self
+
+        def stop(self):
+            pass
+
+    handle = SimpleNamespace(_actor_id=SimpleNamespace(hex=lambda: "a0"))
+    monkeypatch.setattr(ray_collectors, "RayRuntime", FakeRuntime)
+    monkeypatch.setattr(ray_collectors.RayCollectorGroup, "_check_resources", lambda self: None)
+    monkeypatch.setattr(ray_collectors.RayCollectorGroup, "_connect",
+                        lambda self, g, n: SimpleNamespace(remote_collectors=[handle] * n, shutdown=lambda: None))
+    said: list[str] = []
+    ray_collectors.RayCollectorGroup(lambda seed: None, torch.nn.Linear(1, 1), num_workers=2, frames_per_batch=64,
+                                     connect_timeout=123.0, name="navrl/velocity_seed0", say=said.append)
+    assert said[0] == ("Ray: starting 2 collector workers (navrl/velocity_seed0/g0/w*) and waiting for them to join "
+                       "the weight sync (each starts its process, imports torch, builds its env): at most 123 s "
+                       "(--ray-connect-timeout)")
+    assert said[1].startswith("Ray: 2 collector workers (navrl/velocity_seed0/g0/w*) joined in ") and len(said) == 2
+    ray_collectors.RayCollectorGroup(lambda seed: None, torch.nn.Linear(1, 1), num_workers=1, frames_per_batch=64)
+    err = capsys.readouterr().err  # by default on stderr, beside where the bar will be
+    assert "Ray: starting 1 collector worker (navrl/g0/w*)" in err and "at most 300 s" in err
+
+
 def test_sweep_rejects_clashing_or_existing_runs(tmp_path):
     a = VRACERConfig(out_dir=str(tmp_path), seed=1)
     with pytest.raises(ValueError, match="distinct names"):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import re
+import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -153,6 +154,8 @@ class RayCollectorGroup:
             start and after each restart (``--ray-connect-timeout``; TorchRL's own is 60 s). A worker that does
             not join in time stops the run with :class:`CollectorWorkerError` naming it and the wait.
         name: prefix of the actors' names (``<name>/g<generation>/w<worker>``, see ``ray list actors``).
+        say: where the group says what it waits for while its workers start and join the weight sync, and when
+            they have (default: a line on stderr; the wait can take minutes with nothing else on the terminal).
     """
 
     def __init__(
@@ -168,6 +171,7 @@ class RayCollectorGroup:
         max_restarts: int = 3,
         connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
         name: str = "navrl",
+        say: Callable[[str], None] | None = None,
     ) -> None:
         if not connect_timeout > 0:
             raise ValueError(f"--ray-connect-timeout must be a positive number of seconds, got {connect_timeout}")
@@ -179,6 +183,7 @@ class RayCollectorGroup:
         self.env_factory, self.policy = env_factory, policy
         self.num_workers, self.frames_per_batch, self.seed, self.sync = num_workers, frames_per_batch, seed, sync
         self.max_restarts, self.name, self.connect_timeout = max_restarts, name, float(connect_timeout)
+        self.say = say or _say
         self.restarts = 0
         self.failures: list[str] = []  # Ray's error for each worker death, in order
         self.generation = 0
@@ -213,6 +218,12 @@ class RayCollectorGroup:
 
         g, n = self.generation, self.num_workers
         started = time.monotonic()
+        # minutes may pass here with nothing else on the terminal (Ray's own last line is "Started a local Ray
+        # instance"): say what the run waits for, and for how long at most
+        workers = f"{n} collector worker{'s' if n > 1 else ''} ({self.actor_name(0).rsplit('/', 1)[0]}/w*)"
+        self.say(f"Ray: starting {workers}{f' (restart {self.restarts})' if g else ''} and waiting for them to join "
+                 "the weight sync (each starts its process, imports torch, builds its env): at most "
+                 f"{self.connect_timeout:g} s (--ray-connect-timeout)")
         try:
             with weight_sync_deadline(self.connect_timeout):
                 collector = self._connect(g, n)
@@ -224,6 +235,7 @@ class RayCollectorGroup:
                 f"(--ray-connect-timeout; waited {time.monotonic() - started:.0f} s in all for the workers to start, "
                 f"build their envs and reach the rendezvous): on a busy machine or a slow cluster raise "
                 f"--ray-connect-timeout") from err
+        self.say(f"Ray: {workers} joined in {time.monotonic() - started:.0f} s")
         self._last_workers = None
         # the actors' ids, kept here: TorchRL's collector may already have dropped its handles when an error is
         # reported, and the report must still name the worker
@@ -364,6 +376,11 @@ class RayCollectorGroup:
         self.restarts += 1
         self.generation += 1
         self._collector = self._build()
+
+
+def _say(message: str) -> None:
+    """A line on stderr, at once (a progress bar may follow on the same stream)."""
+    print(message, file=sys.stderr, flush=True)
 
 
 def _is_rendezvous_timeout(err: BaseException) -> bool:
