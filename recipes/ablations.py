@@ -29,6 +29,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from navrl.experiment.provenance import provenance
 from navrl.studies.ablations import (
     ABLATIONS,
     WAKE_SHARE_RE,
@@ -65,12 +66,17 @@ def main(argv: list[str] | None = None) -> int:
     status.add_argument("names", nargs="*", metavar="NAME", help="ablations (default: every one begun, not landed)")
     status.add_argument("--results", type=Path, default=ROOT / "results", help="where studies and ablations live")
     status.add_argument("--wakes", type=Path, default=WAKES, help="where flow ablations' wakes are generated")
+    given = argv
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)
     head, tail = argv[:cut], argv[cut + 1:]  # after --: reproduce.py's arguments
     args, unknown = p.parse_known_args(head)
     if unknown and args.command != "run":
         p.error(f"unrecognized arguments: {' '.join(unknown)}")
+    # where the summaries written here come from, taken before any is written (a training ablation's is its
+    # reproduce.py study's own)
+    writes = args.command in ("table", "wakes") or (args.command == "run" and not ABLATIONS[args.name].trains)
+    origin = provenance(given, script=__file__) if writes else {}
 
     if args.command == "list":
         for a in ABLATIONS.values():
@@ -82,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
         a = ABLATIONS[args.name]
         if not a.trains:  # evaluation only: the baseline study's policies on the changed task
             rows = evaluate_ablation(a, ROOT / "results" / f"study_{a.task}", ROOT / "results" / "ablations" / a.name,
-                                     data_dir=WAKES)
+                                     data_dir=WAKES, origin=origin)
             for r in rows:
                 print(f"{a.swimmer} seed {r['seed']}: {100 * r['success_rate']:.2f} %")
             return 0
@@ -97,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         return subprocess.run(cmd).returncode  # the study's own script, with this ablation's arguments
 
     if args.command == "wakes":
-        return wake_table(args.results)
+        return wake_table(args.results, origin)
     out = args.results / "ablations"
     rows, panels = [], []
     for a in ABLATIONS.values():
@@ -114,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "figures").mkdir(parents=True, exist_ok=True)
     if panels:
         fig_ablation_curves(panels).savefig(out / "figures" / "ablation_curves.png", dpi=110)
-    (out / "summary.json").write_text(json.dumps(rows, indent=2))
+    (out / "summary.json").write_text(json.dumps({"rows": rows, "provenance": origin}, indent=2))
     keys = ["name", "swimmer", "task", "what", "runs", "success_mean_percent", "success_std_percent",
             "baseline_mean_percent", "baseline_std_percent", "difference_in_baseline_std",
             "published_mean_percent", "difference_in_published_std", "gap_share",
@@ -162,7 +168,7 @@ def print_status(names: list[str], results: Path, wakes: Path) -> int:
     return 0
 
 
-def wake_table(results: Path) -> int:
+def wake_table(results: Path, origin: dict) -> int:
     """Write and print the wake's share (`wake_share`): one line per swimmer and training, one column per Re."""
     rows = wake_share(results)
     if not any(r["trained_on"] == "same" and r["re"] != 400.0 for r in rows):
@@ -172,7 +178,7 @@ def wake_table(results: Path) -> int:
     out = results / "ablations"
     (out / "figures").mkdir(parents=True, exist_ok=True)
     fig_wake_share(rows).savefig(out / "figures" / "wake_share.png", dpi=110)
-    (out / "wake_share.json").write_text(json.dumps(rows, indent=2))
+    (out / "wake_share.json").write_text(json.dumps({"rows": rows, "provenance": origin}, indent=2))
     keys = ["swimmer", "trained_on", "re", "runs", "success_mean_percent", "success_std_percent", "per_seed_percent"]
     with open(out / "wake_share.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys)

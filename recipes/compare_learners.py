@@ -29,6 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from navrl.experiment.export import export_run_outputs, tensorboard_scalars
+from navrl.experiment.provenance import provenance
 from navrl.studies.study import mean_std
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,7 +82,7 @@ def train_all(args: argparse.Namespace) -> int:
     return int(any(rc for _, rc in results))
 
 
-def table(args: argparse.Namespace) -> int:
+def table(args: argparse.Namespace, origin: dict) -> int:
     names = sorted(p.parent.name for p in args.runs.glob("*/summary.json"))
     if not names:
         print(f"error: no finished runs under {args.runs}", file=sys.stderr)
@@ -130,7 +131,8 @@ def table(args: argparse.Namespace) -> int:
         print(f"| {learner} | {swimmer} | {len(rs)} | {sr[0]:.1f}{spread} % | {ep[0]:,.0f} "
               f"({g['reached_20000']} of {len(rs)} at 20,000) | {g['wall_minutes_mean']:.1f} | "
               f"{g['gradient_steps_per_second_mean']:.0f} |")
-    (args.out / "summary.json").write_text(json.dumps({"groups": summary, "runs": rows}, indent=2))
+    (args.out / "summary.json").write_text(json.dumps({"groups": summary, "runs": rows, "provenance": origin},
+                                                      indent=2))
     fig_curves(curves, args.out / "success_vs_wall_and_episodes.png")
     print(f"wrote {args.out}/ (runs.csv, learning_curves.csv, summary.json, success_vs_wall_and_episodes.png, "
           "policies/, run_summaries/)")
@@ -183,11 +185,12 @@ def main(argv: list[str] | None = None) -> int:
     tab.add_argument("--runs", type=Path, default=ROOT / "runs" / "learners")
     tab.add_argument("--out", type=Path, default=ROOT / "results" / "learners")
     args = p.parse_args(argv)
+    origin = provenance(argv, script=__file__)  # before any output is written
     if args.command == "run":
         if args.minutes <= 0 or args.processes < 1:
             p.error("--minutes must be positive and --processes at least 1")
         return train_all(args)
-    return table(args)
+    return table(args, origin)
 
 
 if __name__ == "__main__":

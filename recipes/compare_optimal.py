@@ -27,6 +27,7 @@ from envs.navigation import TASKS, task_record
 from navrl.experiment.checkpoint import CheckpointError
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, load_policy
+from navrl.experiment.provenance import provenance
 from navrl.planning import oracle_policy, sample_episodes
 from navrl.planning.evaluate import solve_targets, t_opt
 from navrl.planning.wake import default_spacing
@@ -58,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", choices=tuple(TASKS), default=None, help="task preset (default: the policy's own)")
     ap.add_argument("--flow", default=None, help="another flow (a name or a navrl HDF5 wake; default: the task's)")
     args = ap.parse_args(argv)
+    origin = provenance(argv, script=__file__)  # before any output is written
     torch.set_num_threads(args.threads)
     try:
         policy, payload = load_policy(args.checkpoint, device=args.device)
@@ -95,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         "oracle_over_t_opt": quantiles(oracle.trip_time[both] / topt[both]),
         "rl_over_oracle": quantiles(rl.trip_time[both] / oracle.trip_time[both]),
         "dynamics": f"T_opt: continuous time (HJ solve); RL and oracle: the env's Euler steps, Δt = {task.dt:g}",
+        "provenance": origin,
     }
     print(f"policy {payload['sensors']} ({args.checkpoint}); {n} episodes over {args.targets} targets "
           f"({res['finite_t_opt']} with finite T_opt); planner solves {solve_s:.0f} s")

@@ -27,6 +27,7 @@ from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.export import load_policy
 from navrl.experiment.policies import naive_policy
+from navrl.experiment.provenance import provenance
 from navrl.studies.figures import fig_trajectories
 from navrl.studies.published_results import DOUBLE_GYRE_PUBLISHED, DOUBLE_GYRE_TRANSFER
 from navrl.studies.study import mean_std
@@ -51,6 +52,7 @@ def main(argv: list[str] | None = None) -> dict:
                         "arrival rule, disks, phase, radius, U_swim): <out>/naive_settings.json, 4,000 episodes a row")
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
+    origin = provenance(argv, script=__file__)  # before any output is written
     if args.episodes < 1:
         p.error("--episodes must be positive")
     torch.set_num_threads(args.threads)
@@ -83,10 +85,10 @@ def main(argv: list[str] | None = None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.settings:
         settings = naive_settings(args.seed)
-        (args.out / "naive_settings.json").write_text(json.dumps(settings, indent=2))
+        (args.out / "naive_settings.json").write_text(json.dumps({"rows": settings, "provenance": origin}, indent=2))
     summary = {"task": task_record(task), "episodes_per_policy": args.episodes, "seed": args.seed,
                "command": ["recipes/double_gyre.py", *(sys.argv[1:] if argv is None else argv)],
-               "wall_seconds": time.perf_counter() - started, "table": table, "policies": rows}
+               "wall_seconds": time.perf_counter() - started, "table": table, "policies": rows, "provenance": origin}
     (args.out / "double_gyre.json").write_text(json.dumps(summary, indent=2))
     with open(args.out / "double_gyre.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["group", "policy", "trained_on", "success_rate", "success", "exit",

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.evaluation import EXIT_SIDES, evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, load_policy
+from navrl.experiment.provenance import provenance
 from navrl.studies.figures import fig_episode_ends
 from navrl.studies.published_results import SWIMMERS
 
@@ -50,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="evaluation episodes per run (default: the study's own count, else 2500)")
     p.add_argument("--figure-only", action="store_true", help="write the figure and JSON, leave runs.csv alone")
     args = p.parse_args(argv)
+    origin = provenance(argv, script=__file__)  # before the study's files change
     order = {name: i for i, name in enumerate(SWIMMERS)}
     policies = sorted((args.study / "policies").glob("*_seed*.pt"),
                       key=lambda f: (order.get(f.stem.rsplit("_seed", 1)[0], len(order)), f.stem))
@@ -88,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                 if (r["swimmer"], int(r["seed"])) == (swimmer, seed):
                     r.update({k: f"{v:.5f}" for k, v in o.items()})
     (args.study / "episode_ends.json").write_text(json.dumps(
-        {"episodes_per_run": episodes, "evaluation_seed": EVAL_SEED, "runs": ends}, indent=2))
+        {"episodes_per_run": episodes, "evaluation_seed": EVAL_SEED, "runs": ends, "provenance": origin}, indent=2))
     if rows and not args.figure_only:
         fields = list(dict.fromkeys([*rows[0].keys(), *(f"exit_{name}" for name in EXIT_SIDES)]))
         with runs_csv.open("w", newline="") as fh:

@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from navrl.experiment.config import EVAL_SEED
+from navrl.experiment.provenance import provenance
 from navrl.studies.figures import fig_naive_sensitivity
 from navrl.studies.published_results import LETTER, PUBLISHED
 from navrl.studies.sensitivity import naive_sensitivity, sensitivity_variants
@@ -34,6 +35,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    origin = provenance(argv, script=__file__)  # before any output is written
     if args.episodes < 1:
         p.error("--episodes must be positive")
     torch.set_num_threads(args.threads)
@@ -43,7 +45,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "naive_sensitivity.json").write_text(json.dumps(
         {"episodes_per_row": args.episodes, "seed": args.seed, "wall_seconds": wall, "rows": rows,
-         "command": ["recipes/naive_sensitivity.py", *(sys.argv[1:] if argv is None else argv)]}, indent=2))
+         "command": ["recipes/naive_sensitivity.py", *(sys.argv[1:] if argv is None else argv)],
+         "provenance": origin}, indent=2))
     with open(args.out / "naive_sensitivity.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["factor", "variant", "success_percent", "successes", "episodes", "exit_percent",

@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 
 from navrl.experiment.config import EVAL_SEED
+from navrl.experiment.provenance import provenance
 from navrl.studies.figures import fig_noise_robustness
 from navrl.studies.noise import NOISE_LEVELS, noise_sweep, summarize_sweep
 
@@ -59,6 +60,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    origin = provenance(argv, script=__file__)  # before any output is written
     if args.episodes < 1 or any(s < 0 for s in args.sigmas):
         p.error("--episodes must be positive and --sigmas non-negative")
     files = policy_files(args.sources)
@@ -98,7 +100,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     (out / "noise_summary.json").write_text(json.dumps(
         {"command": command, "episodes_per_point": args.episodes, "seed": args.seed, "wall_seconds": wall,
          "points_read_from_cache": cached,
-         "summary": summary, "runs": rows}, indent=2))
+         "summary": summary, "runs": rows, "provenance": origin}, indent=2))
     folders = ", ".join(dict.fromkeys(str(f.parent) for f in files))  # not every file: a glob can be long
     fig_noise_robustness(summary, f"{args.episodes:,} episodes per point; {len(files)} policies from "
                                   f"{folders}").savefig(

@@ -1,13 +1,15 @@
 """Reproduce the letter's study end to end: every swimmer x 5 seeds, the success table and the figures.
 
-    OMP_NUM_THREADS=1 python recipes/reproduce.py --task published   # the study: 3 swimmers x 5 seeds x 20,000 episodes
-    OMP_NUM_THREADS=1 python recipes/reproduce.py                 # the same on the letter's task (success within D/12)
+    OMP_NUM_THREADS=1 python recipes/reproduce.py                 # the study: 3 swimmers x 5 seeds x 20,000 episodes
+                                                                  # on the published task -> runs/study_published/
+    OMP_NUM_THREADS=1 python recipes/reproduce.py --task letter   # the same on the letter's task (success within D/12)
     OMP_NUM_THREADS=1 python recipes/reproduce.py --quick         # every output in < 15 min on 2 cores (small budget)
-    python recipes/reproduce.py --swimmers velocity --seeds 3 --episodes 5000 --out results/velocity_only
+    python recipes/reproduce.py --out results/study_published     # re-make the committed study in place
+    python recipes/reproduce.py --swimmers velocity --seeds 3 --episodes 5000 --out runs/velocity_only
     python recipes/reproduce.py --resume                          # continue an interrupted study
     python recipes/reproduce.py --seeds 2; then --seeds 5 --resume  # a study a few seeds a sitting (see below)
-    python recipes/reproduce.py --letter-vracer --out results/paper   # the letter's V-RACER values (lr, N, N_min, F)
-    python recipes/reproduce.py --smarties-2020 --task published --out results/smarties  # smarties' 2020 defaults
+    python recipes/reproduce.py --letter-vracer --out runs/paper  # the letter's V-RACER values (lr, N, N_min, F)
+    python recipes/reproduce.py --smarties-2020 --out runs/smarties  # smarties' 2020 defaults
     python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.studies.ray_sweep)
 
 Training: the runs train in stacks with stacked parameters (`navrl.experiment.stacked_runs`, equal to separate
@@ -18,7 +20,9 @@ NAME=VALUE` overrides any of them, and `--task` picks the task preset (letter: s
 D/6).  Evaluation: each run on `--eval-episodes` (2,500) deterministic episodes with the common evaluation seed,
 the naive policy on `--naive-episodes` (12,500).
 
-Writes under `--out` (default `results/`): `summary.json` (everything, machine-readable), `runs.csv` (one row
+Writes under `--out` (default `runs/study_<task>/`, git-ignored: a study never overwrites the committed
+`results/` unless told to, e.g. `--out results/study_published`): `summary.json` (everything, machine-readable,
+with the command, the commit and whether the tree was clean: `navrl.experiment.provenance`), `runs.csv` (one row
 per run), `swimmers.csv` (mean +- std over seeds beside the letter's and the published values), `figures/*.png`
 (also logged to TensorBoard under `<out>/runs/tensorboard/study`), `policies/`, `run_summaries/`,
 `training_episodes.npz` and `periodic_evaluations.csv` (what is committed of the runs:
@@ -42,7 +46,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -53,6 +56,7 @@ from envs.navigation import TASKS, NavigationEnv, task_name
 from navrl.experiment.config import LETTER_VRACER, VRACERConfig, task_of
 from navrl.experiment.export import export_run_outputs
 from navrl.experiment.monitor import ResumableTensorboardLogger
+from navrl.experiment.provenance import provenance
 from navrl.studies.figures import (
     fig_episode_ends,
     fig_evaluation_curves,
@@ -101,12 +105,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, default=None, help="evaluation episodes per run (default 2500)")
     p.add_argument("--naive-episodes", type=int, default=None, help="evaluation episodes of the naive policy "
                                                                     "(default 12500)")
-    p.add_argument("--task", choices=tuple(TASKS), default="letter",
-                   help="task preset of every run and evaluation: letter (success within D/12, the default), "
-                        "published (D/6, the Nature Communications version) or double_gyre")
+    p.add_argument("--task", choices=tuple(TASKS), default="published",
+                   help="task preset of every run and evaluation: published (success within D/6, the Nature "
+                        "Communications version, the default), letter (D/12) or double_gyre")
     p.add_argument("--flow", default="", help="the flow instead of the task's own: a name (cylinder_re400, "
                                               "double_gyre) or a navrl HDF5 dataset (another Reynolds number)")
-    p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default results/)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder (default runs/study_<task>, git-ignored; the committed studies are "
+                        "results/study_<task>)")
     p.add_argument("--quick", action="store_true", help="small budget, every figure, < 15 min on 2 cores")
     p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
                    help="override VRACERConfig fields of every run, e.g. --set warmup_frames=4096 lr=3e-4")
@@ -128,6 +134,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: the two cores are shared)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = p.parse_args(argv)
+    if args.out is None:
+        args.out = Path("runs") / f"study_{args.task}"
     quick = QUICK if args.quick else {}
     args.seeds = args.seeds if args.seeds is not None else quick.get("seeds", 5)
     args.episodes = args.episodes if args.episodes is not None else quick.get("episodes", VRACERConfig().episodes)
@@ -148,6 +156,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
+    origin = provenance(argv, script=__file__)  # before the study writes anything (into results/, say)
     torch.set_num_threads(args.threads)
     started = time.perf_counter()
     out: Path = args.out
@@ -208,8 +217,7 @@ def main(argv: list[str] | None = None) -> dict:
     # 5. the summary: JSON, the two CSV tables, and the table on the terminal
     walls = {"training": train_walls, "training_total": t_train - started, "evaluation": t_eval - t_train,
              "figures": time.perf_counter() - t_eval, "total": time.perf_counter() - started}
-    command = sys.argv if argv is None else ["recipes/reproduce.py", *argv]
-    summary = summarize(args, command, configs, task, table=table, runs=run_rows, naive=naive, wake=wake,
+    summary = summarize(args, origin, configs, task, table=table, runs=run_rows, naive=naive, wake=wake,
                         figures=paths, outputs=outputs, wall_seconds=walls)
     (out / "summary.json").write_text(json.dumps(finite(summary), indent=2, allow_nan=False))
     write_tables(out, run_rows, table, tname)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from navrl.experiment.provenance import provenance
 from navrl.studies.reynolds import (
     FAMILY_DOMAIN,
     WAKE_FAMILY,
@@ -111,12 +112,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="solver threads (default: all cores)")
     p.add_argument("--out", type=Path, default=Path("results/reynolds"), help="output folder")
     args = p.parse_args(argv)
+    origin = provenance(argv, script=__file__)  # before any output is written
     found = wakes(args)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.command == "validate":
         report = {f"{re:g}": validate_wake(path) for re, path in found.items()}
         missing = [] if args.wake else [f"{re:g}" for re in args.re if re not in found]
-        (args.out / "validation.json").write_text(json.dumps({"wakes": report, "not_generated": missing}, indent=2))
+        (args.out / "validation.json").write_text(json.dumps({"wakes": report, "not_generated": missing,
+                                                                       "provenance": origin}, indent=2))
         print(f"\n{'Re':>6s} {'St':>8s} {'St ref':>8s} {'C_d':>7s} {'C_l':>7s}  checks")
         for re, v in report.items():
             r = v["results"]
@@ -143,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
             w.writerow([r["swimmer"], r["seed"], trained, r["re"], f"{100 * r['success_rate']:.3f}", r["episodes"],
                         r["flow"]])
     command = ["recipes/reynolds_family.py", *(sys.argv[1:] if argv is None else argv)]
-    (args.out / "success_vs_re.json").write_text(json.dumps({"command": command, "rows": rows}, indent=2))
+    (args.out / "success_vs_re.json").write_text(json.dumps({"command": command, "rows": rows, "provenance": origin},
+                                                            indent=2))
     fig_success_vs_re(rows).savefig(args.out / "success_vs_re.png", dpi=110)
     print(f"wrote {args.out}/success_vs_re.csv, .json, .png")
     return 0

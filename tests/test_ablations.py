@@ -51,7 +51,8 @@ def test_the_table_compares_with_the_baseline_in_its_std(tmp_path):
     rows = list(csv.DictReader(open(out / "ablations.csv")))
     assert [r["name"] for r in rows] == ["flow_blind_paper"]  # only the finished ablation
     assert float(rows[0]["gap_share"]) == pytest.approx(20.0 / 19.4)
-    assert json.loads((out / "summary.json").read_text())[0]["runs"] == 3
+    table = json.loads((out / "summary.json").read_text())
+    assert table["rows"][0]["runs"] == 3 and table["provenance"]["argv"][:2] == ["recipes/ablations.py", "table"]
     assert (out / "figures" / "ablation_curves.png").stat().st_size > 10_000
 
 

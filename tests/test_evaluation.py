@@ -129,3 +129,50 @@ def test_the_episodes_depend_only_on_the_seed_and_the_count():
         assert torch.equal(res.start, ref.start) and torch.equal(res.target, ref.target)
         assert torch.equal(res.start_time, ref.start_time) and torch.equal(res.success, ref.success)
         assert torch.equal(res.failure, ref.failure)
+
+
+def _evaluate_recipe():
+    """`recipes/evaluate.py` as a module (recipes are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "recipes" / "evaluate.py"
+    spec = importlib.util.spec_from_file_location("evaluate_recipe", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_evaluate_recipe_writes_json_and_png_beside_the_policy(tmp_path, capsys, monkeypatch):
+    """What the README promises: `evaluate.py POLICY` writes `<stem>_evaluation.json` and `<stem>_trajectories.png`
+    next to the policy and says where; `--out` moves both, `--no-write` writes neither, an unwritable folder is
+    evaluated all the same with a word on `--out`."""
+    from navrl.experiment.export import export_policy
+    from navrl.vracer.networks import make_actor_critic
+
+    recipe = _evaluate_recipe()
+    torch.manual_seed(0)
+    run = tmp_path / "run"
+    policy = export_policy(run / "policy.pt", make_actor_critic(4, 1).net, {}, "velocity",
+                           NavigationEnv(1, sensors="velocity", task="published").config)
+    assert recipe.main([str(policy), "--episodes", "12"]) == 0
+    printed = capsys.readouterr().out
+    summary_path, figure_path = run / "policy_evaluation.json", run / "policy_trajectories.png"
+    assert f"summary: {summary_path}" in printed and f"figure: {figure_path}" in printed
+    summary = json.loads(summary_path.read_text())
+    assert summary["episodes"] == 12 and summary["task"]["name"] == "published"
+    assert summary["provenance"]["argv"][:2] == ["recipes/evaluate.py", str(policy)]
+    assert figure_path.stat().st_size > 10_000
+
+    assert recipe.main([str(policy), "--episodes", "12", "--out", str(tmp_path / "elsewhere")]) == 0
+    assert sorted(p.name for p in (tmp_path / "elsewhere").iterdir()) == ["policy_evaluation.json",
+                                                                          "policy_trajectories.png"]
+    for path in (summary_path, figure_path):
+        path.unlink()
+    assert recipe.main([str(policy), "--episodes", "12", "--no-write"]) == 0
+    assert sorted(p.name for p in run.iterdir()) == ["policy.pt"]
+    capsys.readouterr()
+    monkeypatch.setattr(recipe.os, "access", lambda *args: False)  # a read-only folder (root may write anywhere)
+    assert recipe.main([str(policy), "--episodes", "12"]) == 0
+    assert f"no files written: {run} is not writable; pass --out DIR" in capsys.readouterr().out
+    assert sorted(p.name for p in run.iterdir()) == ["policy.pt"]

@@ -77,11 +77,11 @@ def test_minimal_study_writes_every_output(tmp_path):
     episodes = np.load(out / "training_episodes.npz")
     for r in data["runs"]:
         assert episodes[f"{r['run']}/returns"].shape == (r["training_episodes"],)
-        assert load_policy(out / "policies" / f"{r['run']}.pt")[1]["task_name"] == "letter"
+        assert load_policy(out / "policies" / f"{r['run']}.pt")[1]["task_name"] == "published"  # the default
     with open(out / "periodic_evaluations.csv") as fh:
         evals = list(csv.DictReader(fh))
     assert {e["run"] for e in evals} == names and all(0 <= float(e["eval_success_rate"]) <= 1 for e in evals)
-    assert data["study"]["task"]["name"] == "letter" and set(data["versus_published"]) == set(data["swimmers"])
+    assert data["study"]["task"]["name"] == "published" and set(data["versus_published"]) == set(data["swimmers"])
     # every figure, as PNG and in TensorBoard
     for name in reproduce.FIGURES:
         assert_real_figure(out / "figures" / f"{name}.png")
@@ -180,9 +180,13 @@ def test_options():
         reproduce.parse_args(["--set", "no_such_field=1"])
     assert reproduce.parse_args(["--letter-vracer"]).overrides == reproduce.LETTER_VRACER
     assert reproduce.parse_args(["--letter-vracer", "--set", "lr=2e-4"]).overrides["lr"] == 2e-4
-    assert args.task == "letter" and all(c.task == "letter" for c in configs["velocity"])
-    published = study.study_configs(reproduce.parse_args(["--task", "published"]))
-    assert {c.task for cfgs in published.values() for c in cfgs} == {"published"}
+    # the published task by default, written under the git-ignored runs/ (never into the committed results/)
+    assert args.task == "published" and all(c.task == "published" for c in configs["velocity"])
+    assert args.out == Path("runs") / "study_published"
+    letter = reproduce.parse_args(["--task", "letter"])
+    assert letter.out == Path("runs") / "study_letter"
+    assert {c.task for cfgs in study.study_configs(letter).values() for c in cfgs} == {"letter"}
+    assert reproduce.parse_args(["--out", "results/study_published"]).out == Path("results/study_published")
     with pytest.raises(SystemExit):
         reproduce.parse_args(["--task", "no_such_task"])
     with pytest.raises(SystemExit):

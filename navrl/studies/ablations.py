@@ -175,11 +175,16 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path) -> dict:
 
 
 def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: int = 2500,
-                      data_dir: Path | None = None) -> list[dict]:
+                      data_dir: Path | None = None, origin: dict | None = None) -> list[dict]:
     """An evaluation-only ablation: each of the baseline study's policies of the swimmer on the changed task (and
     flow: its wake under `data_dir`, generated if missing), on the study's own evaluation episodes (the common
-    seed, `episodes` per run); writes ``<out>/runs.csv`` (the study's columns) and ``summary.json``."""
+    seed, `episodes` per run); writes ``<out>/runs.csv`` (the study's columns) and ``summary.json`` (with
+    `origin`, the command's `navrl.experiment.provenance.provenance`; default: this process's).  Paths in both
+    are relative to the repository root where they lie inside it."""
     from envs.navigation import task_preset, task_record
+    from navrl.experiment.provenance import provenance, repo_relative
+
+    origin = provenance() if origin is None else origin
 
     from .study import evaluate_policy_file
 
@@ -199,15 +204,15 @@ def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: i
         rows.append({"swimmer": ablation.swimmer, "seed": int(path.stem.rsplit("_seed", 1)[1]),
                      "success_rate": res.success_rate, "exit": o["exit"], "collision": o["collision"],
                      "timeout": o["timeout"], **res.end_breakdown(), "episodes": res.episodes,
-                     "policy": str(path)})
+                     "policy": repo_relative(path)})
     Path(out).mkdir(parents=True, exist_ok=True)
     with open(Path(out) / "runs.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
     (Path(out) / "summary.json").write_text(json.dumps(
-        {"ablation": ablation.name, "what": ablation.what, "baseline": str(baseline), "task": task_record(task),
-         "episodes_per_run": episodes, "runs": rows}, indent=2))
+        {"ablation": ablation.name, "what": ablation.what, "baseline": repo_relative(baseline),
+         "task": task_record(task), "episodes_per_run": episodes, "runs": rows, "provenance": origin}, indent=2))
     return rows
 
 

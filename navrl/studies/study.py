@@ -242,11 +242,13 @@ def versus_published(table: dict[str, dict], task: str = "published") -> dict[st
     return out
 
 
-def summarize(args: argparse.Namespace, command: list[str], configs: dict[str, list[VRACERConfig]],
+def summarize(args: argparse.Namespace, origin: dict, configs: dict[str, list[VRACERConfig]],
               task: NavigationConfig, *, table: dict[str, dict], runs: list[dict], naive: EvaluationResult,
               wake: dict | None, figures: dict[str, Path], outputs: dict[str, str], wall_seconds: dict) -> dict:
     """Everything the study found, machine-readable (``summary.json``): its settings, where the time went, ours
-    beside the letter's and the published success rates, every run, the checks the README states, and the files."""
+    beside the letter's and the published success rates, every run, the checks the README states, the files, and
+    where it came from (`origin`: `navrl.experiment.provenance.provenance` of the command, taken as it started;
+    ``study.command`` is its ``argv``)."""
     out: Path = args.out
     order = [n for n in ("naive", *SWIMMERS) if n in table]
     means = [table[n]["success_mean"] for n in order]
@@ -259,7 +261,7 @@ def summarize(args: argparse.Namespace, command: list[str], configs: dict[str, l
                   "naive_episodes": args.naive_episodes, "evaluation_seed": EVAL_SEED, "quick": args.quick,
                   "backend": args.backend, "processes": args.processes, "task": task_record(task),
                   "overrides": {k: (list(v) if isinstance(v, tuple) else v) for k, v in args.overrides.items()},
-                  "config": dataclasses.asdict(first[0]), "command": command,
+                  "config": dataclasses.asdict(first[0]), "command": origin["argv"],
                   "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
         "wall_seconds": wall_seconds,
         "letter_percent": {n: {"value": letter[n][0], "states": letter[n][1]} for n in order if n in letter},
@@ -273,6 +275,7 @@ def summarize(args: argparse.Namespace, command: list[str], configs: dict[str, l
         "wake_convection_speed": wake,
         "figures": {k: str(v.relative_to(out)) for k, v in figures.items()},
         "outputs": outputs,
+        "provenance": origin,
     }
 
 
