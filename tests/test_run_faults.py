@@ -221,3 +221,108 @@ def test_a_failing_checkpoint_write_leaves_the_previous_one(tmp_path, monkeypatc
     state = load_checkpoint(tmp_path / "disk" / "checkpoint.pt")  # the second write: intact and loadable
     assert state["record"]["returns"].numel() >= 100
     assert not list((tmp_path / "disk").glob(".*.tmp")), "no half-written temporary file is left"
+
+
+# -- Ctrl-C -------------------------------------------------------------------------------------------------------
+#: the recipe's flags of a tiny run (the recipe's defaults otherwise)
+TINY_FLAGS = ["--sensors", "flow_blind", "--envs-per-worker", "16", "--frames-per-batch", "128", "--warmup-frames",
+              "600", "--batch-size", "64", "--memory-size", "4096", "--eval-every", "1000000", "--eval-episodes", "16",
+              "--final-eval-episodes", "32", "--checkpoint-every", "50", "--no-compile", "--no-progress"]
+
+
+def _raise_on_call(monkeypatch, owner, name: str, after: int) -> list[int]:
+    """Make ``owner.name`` raise KeyboardInterrupt (what Ctrl-C raises) on its call number `after` + 1."""
+    real, calls = getattr(owner, name), [0]
+
+    def interrupting(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == after + 1:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(owner, name, interrupting)
+    return calls
+
+
+def test_ctrl_c_after_a_batch_saves_a_checkpoint_and_resume_goes_on(tmp_path, monkeypatch, capsys):
+    """A KeyboardInterrupt where the run is consistent (after its gradient steps) saves a checkpoint there, says
+    where and how to continue, and exits 130 without a traceback; that command continues the run, its curve whole."""
+    from navrl.experiment.run import Run
+    from navrl.experiment.single_run import main
+    from navrl.experiment.training import EXIT_INTERRUPTED
+
+    argv = [*TINY_FLAGS, "--workers", "0", "--episodes", "150", "--out-dir", str(tmp_path), "--name", "c"]
+    _raise_on_call(monkeypatch, Run, "after_batch", after=20)  # past the warm-up: gradient steps were taken
+    assert main(VRACERConfig(), argv=argv) == EXIT_INTERRUPTED == 130
+    err = capsys.readouterr().err
+    ckpt = tmp_path / "c" / "checkpoint.pt"
+    state = load_checkpoint(ckpt)
+    episodes = int(state["record"]["returns"].numel())
+    assert 0 < episodes < 150 and state["learner"]["steps_done"] > 0
+    assert f"c: checkpoint saved now, at {episodes:,} episodes: {ckpt}" in err
+    assert err.rstrip().endswith(f"continue with: python {sys.argv[0]} " + " ".join(argv) + " --resume")
+    assert "Traceback" not in err
+
+    monkeypatch.undo()
+    assert main(VRACERConfig(), argv=[*argv, "--resume"]) == 0
+    summary = json.loads((tmp_path / "c" / "summary.json").read_text())
+    assert summary["resumes"] == 1 and summary["episodes"] >= 150
+    steps = [s for s, _ in tensorboard_scalars(tmp_path / "tensorboard" / "c", "episode/reward")]
+    assert steps == list(range(1, summary["episodes"] + 1)), "the interrupted batch's episodes are logged once"
+
+
+def test_ctrl_c_inside_a_gradient_step_keeps_the_last_checkpoint(tmp_path, monkeypatch, capsys):
+    """Inside the learner's update a checkpoint could hold half a step: the last one is kept, and the message says
+    so (and which), with the same command to continue."""
+    from navrl.experiment.learner import VRACERLearner
+    from navrl.experiment.single_run import main
+
+    argv = [*TINY_FLAGS, "--workers", "0", "--episodes", "10000", "--out-dir", str(tmp_path), "--name", "g"]
+    ckpt = tmp_path / "g" / "checkpoint.pt"
+    real_update, seen = VRACERLearner.update, []
+
+    def update(self, data):  # Ctrl-C in the first update after the first checkpoint with gradient steps in it
+        if not seen and _episodes_saved(ckpt) and load_checkpoint(ckpt)["learner"]["steps_done"] > 0:
+            seen.append(load_checkpoint(ckpt))
+            raise KeyboardInterrupt
+        return real_update(self, data)
+
+    monkeypatch.setattr(VRACERLearner, "update", update)
+    assert main(VRACERConfig(), argv=argv) == 130
+    err = capsys.readouterr().err
+    kept = load_checkpoint(ckpt)
+    saved = int(seen[0]["record"]["returns"].numel())
+    assert int(kept["record"]["returns"].numel()) == saved, "the checkpoint is the one written before"
+    assert (f"g: interrupted inside its gradient steps, where a checkpoint could hold half a step: kept its last "
+            f"checkpoint {ckpt} ({saved:,} episodes)") in err
+    assert "continue with: python" in err and err.rstrip().endswith("--resume") and "Traceback" not in err
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="process groups, /proc")
+def test_a_real_ctrl_c_finishes_the_batch_saves_and_prints_the_command_that_continues(tmp_path):
+    """SIGINT to the whole process group (what Ctrl-C in a terminal sends: the trainer and its collector worker),
+    through the recipe itself: exit 130, no traceback, a checkpoint saved at the end of the batch; the printed
+    command, run as printed, continues the run to its budget."""
+    script = "recipes/train_velocity.py"
+    args = [*TINY_FLAGS, "--workers", "1", "--episodes", "200", "--out-dir", str(tmp_path), "--name", "r"]
+    proc = subprocess.Popen([sys.executable, script, *args], env=ENV, cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    ckpt = tmp_path / "r" / "checkpoint.pt"
+    _wait_for(lambda: _episodes_saved(ckpt) >= 50, proc)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    assert "Ctrl-C: stopping after this batch" in err and "r: checkpoint saved now, at " in err
+    command = err.strip().splitlines()[-1].removeprefix("continue with: ")
+    assert command == "python " + " ".join([script, *args, "--resume"])
+    saved = _episodes_saved(ckpt)
+    assert f"at {saved:,} episodes: {ckpt}" in err
+
+    import shlex
+
+    done = subprocess.run([sys.executable, *shlex.split(command)[1:]], env=ENV, cwd=ROOT, capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["resumes"] == 1 and summary["episodes"] >= 200 and summary["collector_restarts"] == 0

@@ -17,6 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from navrl.experiment.checkpoint import load_checkpoint
 from navrl.experiment.config import VRACERConfig, parse_args
+from navrl.experiment.provenance import provenance
 from navrl.experiment.run import summary_text
 from navrl.experiment.single_run import train
 
@@ -37,7 +38,12 @@ def test_tiny_run_writes_logs_checkpoint_policy_and_summary(tmp_path):
     summary = train(cfg)
     run = tmp_path / cfg.run_name
     assert summary["episodes"] >= 120 and summary["gradient_steps"] > 0
-    assert json.loads((run / "summary.json").read_text())["evaluation"]["episodes"] == 64
+    written = json.loads((run / "summary.json").read_text())
+    assert written["evaluation"]["episodes"] == 64
+    # where it came from: this command (no absolute path to the script), the checkout's commit, a clean tree or not
+    origin = written["provenance"]
+    assert set(origin) == {"argv", "git_commit", "git_clean"} and not Path(origin["argv"][0]).is_absolute()
+    assert origin == provenance()
     tags, images = scalars(tmp_path / "tensorboard" / cfg.run_name)
     for tag in ("episode/reward", "episode/reward_avg201", "train/success_rate_avg201", "eval/success_rate",
                 "eval/trip_time_mean", "eval/outcome_exit", "loss/loss_policy", "loss/loss_value", "loss/loss_kl",

@@ -72,10 +72,16 @@ CLOSE_IN_WORKERS: set[int] = set()
 
 
 def worker_env(make_env: Callable, parent_pid: int, *args, **kwargs):
-    """In a collector worker process: tie the worker's life to its trainer's (:func:`die_with_parent`), close
-    the descriptors of `CLOSE_IN_WORKERS`, then build its env with ``make_env(*args, **kwargs)``."""
+    """In a collector worker process: tie the worker's life to its trainer's (:func:`die_with_parent`), ignore
+    SIGINT, close the descriptors of `CLOSE_IN_WORKERS`, then build its env with ``make_env(*args, **kwargs)``.
+
+    SIGINT: Ctrl-C in a terminal reaches every process of the foreground group, the workers too.  The trainer
+    answers it (it finishes its batch, saves a checkpoint and shuts the workers down:
+    `navrl.experiment.training`); a worker that died of it first would be taken for a crash and restarted."""
     if os.getpid() != parent_pid:  # TorchRL may build an env in the trainer too (e.g. for specs): leave it alone
         die_with_parent(parent_pid)
+        if threading.current_thread() is threading.main_thread():  # where a handler can be set
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         for fd in list(CLOSE_IN_WORKERS):
             try:
                 os.close(fd)

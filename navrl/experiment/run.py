@@ -31,9 +31,9 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .config import EVAL_SEED, RunConfig
 from .evaluation import evaluate, evaluation_swimmers
 from .export import write_policy
-from .factories import finished_episodes
 from .figures import plot_evaluation, plot_heading_field, plot_training_curve
-from .monitor import EpisodeRecord, ResumableTensorboardLogger
+from .monitor import EpisodeRecord, ResumableTensorboardLogger, finished_episodes
+from .provenance import provenance
 
 __all__ = ["RESUME_SEED_STRIDE", "CheckpointWriteError", "ResumeMismatch", "Run", "RunDirectoryInUse", "RunStopped",
            "check_resumed_task", "summary_text"]
@@ -86,6 +86,8 @@ class Run:
         self.t0 = time.perf_counter()
         self.wall_before = 0.0  # wall seconds of the sessions before this one (restored on resume)
         self.stop_reason: str | None = None  # why the run stopped before its episode budget, if it did
+        # the command and commit of this session, taken as it starts (for its summary: `navrl.experiment.provenance`)
+        self.provenance = provenance()
 
     # -- one writer per directory ---------------------------------------------------------------------------
     def _lock(self) -> None:
@@ -163,6 +165,7 @@ class Run:
             (self.dir / "config.json").write_text(json.dumps(cfg.record(), indent=2))
         self.eval_env = NavigationEnv(evaluation_swimmers(cfg.eval_episodes), sensors=cfg.sensors,
                                       device=cfg.device, config=self.task)
+        self._logged_until = start
         self.next_eval = (start // cfg.eval_every + 1) * cfg.eval_every
         self.next_ckpt = (start // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         self.t0 = time.perf_counter()
@@ -187,9 +190,14 @@ class Run:
         return self.stop_reason or "episodes"
 
     def record_batch(self, data: TensorDictBase) -> int:
-        """Record the episodes that ended in a collected batch; returns how many."""
-        self._logged_until = self.record.count
+        """Record the episodes that ended in a collected batch; returns how many (logged by `after_batch`)."""
         return self.record.add(**finished_episodes(data))
+
+    def log_episodes(self) -> None:
+        """Log the episodes recorded since the last call (each once: a checkpoint taken outside `after_batch`, at
+        an interruption, logs them first, so that a resumed run's curve has no gap)."""
+        self.record.log(self.logger, since=self._logged_until)
+        self._logged_until = self.record.count
 
     def log_diagnostics(self, scalars: Mapping[str, float]) -> None:
         """Scalars of the last gradient step (``navrl.vracer.learner.step_diagnostics`` and throughput), on the
@@ -200,7 +208,7 @@ class Run:
     def after_batch(self, policy, save) -> None:
         """Log the batch's episodes, then the periodic evaluation and checkpoint when due (``save()``: write the
         checkpoint, e.g. ``lambda: run.save(...)``)."""
-        self.record.log(self.logger, since=self._logged_until)
+        self.log_episodes()
         if self.record.count >= self.next_eval:
             self.periodic_evaluation(policy)
             self.next_eval += self.cfg.eval_every
@@ -283,6 +291,7 @@ class Run:
             "frames_per_second": (frames - frames0) / wall,
             "gradient_steps_per_second": (gradient_steps - steps0) / wall, "resumes": self.resumes,
             "backend": cfg.backend, **extra, "evaluation": res.summary(),
+            "provenance": self.provenance,  # the session that finished the run (a resumed run's last)
         }
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
         self.logger.experiment.flush()

@@ -13,6 +13,11 @@ collector, then the loop::
             run.after_batch(...)               # logs, periodic evaluation and checkpoint when due
             if run.done: finish it             # last checkpoint, exported policy, final evaluation, summary
 
+Ctrl-C stops the loop cleanly (`TrainingInterrupted`): the first one lets the batch in hand finish, then every run
+saves its checkpoint; a second one, or a KeyboardInterrupt raised inside a gradient step, keeps each run's last
+checkpoint instead (a checkpoint taken there could hold half a step).  `main` prints which, and the command that
+continues, and exits with 130.
+
 `train(cfg, make_learner)` is that loop for one run: V-RACER (`navrl.experiment.single_run`), SAC (``recipes/sac``)
 and PPO (``recipes/ppo``) train through it, and `navrl.experiment.stacked_runs.train_many` is the same loop for a
 stack.
@@ -23,11 +28,16 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import os
+import shlex
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
@@ -43,13 +53,26 @@ from .learner import Learner, LearnerGroup, SingleLearner
 from .monitor import compile_notice
 from .run import Run, RunStopped, summary_text
 
-__all__ = ["LOG_INTERVAL_S", "main", "train", "train_runs"]
+__all__ = ["EXIT_INTERRUPTED", "LOG_INTERVAL_S", "TrainingInterrupted", "main", "resume_command", "train",
+           "train_runs"]
 
 #: seconds between two logged sets of a run's learner diagnostics and speed scalars
 LOG_INTERVAL_S = 5.0
 
+#: exit status after Ctrl-C (128 + SIGINT, what a shell reports for a process that SIGINT ended)
+EXIT_INTERRUPTED = 128 + signal.SIGINT
+
 LearnerFactory = Callable[[RunConfig, NavigationConfig], Learner]
 GroupFactory = Callable[[list[RunConfig], NavigationConfig], LearnerGroup]
+
+
+class TrainingInterrupted(RunStopped):
+    """Ctrl-C (or another KeyboardInterrupt) stopped the loop; the message says, per run, whether its checkpoint
+    was saved now or its last one kept, and where.  ``checkpoints``: each run's checkpoint file (None: none yet)."""
+
+    def __init__(self, message: str, checkpoints: dict[str, Path | None]):
+        super().__init__(message)
+        self.checkpoints = checkpoints
 
 
 def train(cfg: RunConfig, make_learner: LearnerFactory) -> dict:
@@ -58,7 +81,8 @@ def train(cfg: RunConfig, make_learner: LearnerFactory) -> dict:
 
     Expected faults (a collector out of restarts, a non-finite step, a checkpoint that cannot be written, a run
     directory in use) raise :class:`~navrl.experiment.run.RunStopped`, whose message names the last good
-    checkpoint; `main` prints it as one line."""
+    checkpoint; `main` prints it as one line.  Ctrl-C raises `TrainingInterrupted` (a `RunStopped`), after the
+    checkpoint it allows (see the module docstring)."""
     check_backend(cfg)
     if cfg.workers > 0 and cfg.backend == "local":
         mp.set_start_method("fork", force=True)  # 0.1 s worker start instead of spawn's ~4 s
@@ -184,23 +208,31 @@ def _loop(members: list[_Member], group: LearnerGroup, show: bool, position: int
                "+".join(dict.fromkeys(c.sensors for c in cfgs)) + f" x{len(cfgs)}")
     live = [m for m in members if m.summary is None]
     trained = bool(live)
+    # where a KeyboardInterrupt finds the loop: a checkpoint is consistent between batches, while collecting (no
+    # run has stored or counted its new batch) and after the gradient steps; not inside them
+    at = _Where()
     try:
-        with compile_notice(bar):  # the bar says so while the first steps compile
+        with compile_notice(bar), _deferred_interrupt() as interrupted:  # the bar says so while steps compile
             for m in live:
                 if m.run.done:  # resumed at its budget: only the outputs are missing
+                    at.finishing = m.index
                     _finish(m, group, phases)
+            at.finishing = None
             live = [m for m in live if m.summary is None]
             while live:
+                at.phase = "collect"
                 t = time.perf_counter()
                 batches = {}
                 for m in live:
                     with group.rng(m.index):
-                        data = next(m.batches)
-                    bar.update(m.run.record_batch(data))
-                    batches[m.index] = data
+                        batches[m.index] = next(m.batches)
+                at.phase = "learn"
+                for m in live:
+                    bar.update(m.run.record_batch(batches[m.index]))
                 t1 = time.perf_counter()
                 group.update(batches)
                 t2 = time.perf_counter()
+                at.phase = "after_batch"
                 for m in live:
                     m.collector.update_policy_weights_()
                     learner = m.learner
@@ -217,13 +249,20 @@ def _loop(members: list[_Member], group: LearnerGroup, show: bool, position: int
                             bar.set_postfix(live=len(live), **group.progress(elapsed))
                     m.run.after_batch(learner.policy, partial(_save, m, group))
                     if m.run.done:
+                        at.finishing = m.index
                         _finish(m, group, phases)
+                        at.finishing = None
                 phases["collect"] += t1 - t
                 phases["learn"] += t2 - t1
                 phases["after_batch"] += time.perf_counter() - t2
                 live = [m for m in live if m.summary is None]
+                if live and interrupted():  # the first Ctrl-C, now that the batch is done
+                    raise KeyboardInterrupt
     except (CollectorWorkerError, NonFiniteError) as err:
         raise _stopped(live, err) from err
+    except KeyboardInterrupt:
+        bar.close()
+        raise _interrupted(live, group, at) from None
     finally:
         bar.close()
     if show and len(members) == 1 and trained:
@@ -231,13 +270,105 @@ def _loop(members: list[_Member], group: LearnerGroup, show: bool, position: int
     return [m.summary for m in members]
 
 
+@dataclass
+class _Where:
+    """Where the loop is, for a KeyboardInterrupt: its phase, and the run writing its final outputs (if one is)."""
+
+    phase: str = "start"
+    finishing: int | None = None
+
+
+#: the phases in which a run's learner, memory and record agree, so that a checkpoint may be taken
+_CONSISTENT = ("collect", "after_batch")
+#: why a run's last checkpoint is kept rather than one saved at the interruption
+_KEPT_BECAUSE = {
+    "start": "interrupted before its first batch, nothing new to save",
+    "learn": "interrupted inside its gradient steps, where a checkpoint could hold half a step",
+    "finish": "interrupted while writing its final outputs (the final checkpoint comes first)",
+}
+
+
+@contextmanager
+def _deferred_interrupt() -> Iterator[Callable[[], bool]]:
+    """The first Ctrl-C (SIGINT) only asks the loop to stop (the block's value, a callable, then returns True): it
+    finishes the batch in hand, its gradient steps and any evaluation or checkpoint due, so that every run can save
+    a consistent checkpoint.  A second Ctrl-C raises KeyboardInterrupt at once.  Outside the main thread, or under
+    a SIGINT handler someone else installed, SIGINT is left alone (a KeyboardInterrupt is still handled)."""
+    if threading.current_thread() is not threading.main_thread() \
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield lambda: False
+        return
+    asked: list[float] = []
+
+    def handler(signum, frame) -> None:
+        if asked:
+            raise KeyboardInterrupt
+        asked.append(time.monotonic())
+        # os.write, not print: a handler that prints while the bar is printing could hit a reentrant write
+        os.write(2, b"\nCtrl-C: stopping after this batch (its gradient steps, any evaluation or checkpoint due), "
+                    b"then saving a checkpoint; Ctrl-C again to stop at once and keep the last checkpoint\n")
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield lambda: bool(asked)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _interrupted(live: list[_Member], group: LearnerGroup, at: _Where) -> TrainingInterrupted:
+    """Save each live run's checkpoint where that is consistent, else keep its last; the message says which."""
+    lines, checkpoints = [], {}
+    for m in live:
+        run, name = m.run, m.run.cfg.run_name
+        if m.summary is not None:
+            lines.append(f"{name}: finished, its outputs are written ({run.dir})")
+            checkpoints[name] = run.ckpt_path
+            continue
+        finishing = at.finishing == m.index
+        why = _KEPT_BECAUSE["finish" if finishing else at.phase] if finishing or at.phase not in _CONSISTENT else ""
+        if not why:
+            try:
+                run.log_episodes()  # a batch recorded but not yet logged: the resumed curve has no gap
+                _save(m, group)
+                lines.append(f"{name}: checkpoint saved now, at {run.saved_episodes:,} episodes: {run.ckpt_path}")
+                checkpoints[name] = run.ckpt_path
+                continue
+            except KeyboardInterrupt:
+                why = "a second Ctrl-C interrupted the save (it is atomic: the previous checkpoint is intact)"
+            except RunStopped as err:
+                why = f"saving failed ({err})"
+        if run.saved_episodes is not None or run.ckpt_path.exists():
+            at_episodes = f" ({run.saved_episodes:,} episodes)" if run.saved_episodes is not None else ""
+            lines.append(f"{name}: {why}: kept its last checkpoint {run.ckpt_path}{at_episodes}")
+            checkpoints[name] = run.ckpt_path
+        else:
+            lines.append(f"{name}: {why}; it wrote no checkpoint yet (--resume starts it again)")
+            checkpoints[name] = None
+    return TrainingInterrupted("interrupted (Ctrl-C):\n" + "\n".join(f"  {line}" for line in lines), checkpoints)
+
+
+def resume_command(argv: list[str] | None = None, script: str | None = None) -> str:
+    """The command that continues this one: ``python <script> <its arguments> --resume`` (shell-quoted; the
+    script as it was typed, ``sys.argv[0]``, and the arguments ``argv``, default ``sys.argv[1:]``)."""
+    args = [a for a in (sys.argv[1:] if argv is None else argv) if a != "--no-resume"]
+    return shlex.join(["python", script or sys.argv[0], *args, *([] if "--resume" in args else ["--resume"])])
+
+
 def main(defaults: RunConfig, make_learner: LearnerFactory, description: str | None = None,
          argv: list[str] | None = None) -> int:
     """A training recipe's command line: ``--flags`` over ``defaults``, `train`, and an expected fault as one
-    ``error:`` line (exit code 1) instead of a traceback."""
+    ``error:`` line (exit code 1) instead of a traceback; Ctrl-C as the checkpoint saved or kept and the command
+    that continues (exit code 130, `EXIT_INTERRUPTED`)."""
     cfg = parse_args(defaults, argv, description=description)
     try:
         train(cfg, make_learner)
+    except TrainingInterrupted as err:
+        print(f"\n{err}\ncontinue with: {resume_command(argv)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:  # before the loop (building the learner or the collectors) or after it
+        print(f"\ninterrupted (Ctrl-C) outside the training loop: the run's last checkpoint, if any, is as it was\n"
+              f"continue with: {resume_command(argv)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except (RunStopped, FileExistsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
