@@ -29,8 +29,7 @@ from envs.navigation.flows import flow_members, flow_name
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
 from navrl.experiment.export import env_for, load_policy, task_config
-
-from .records import record_path
+from navrl.experiment.provenance import repo_relative
 
 __all__ = [
     "DEFAULT_DOMAIN", "FAMILY_DOMAIN", "WAKE_FAMILY", "ensure_wake", "family_domain", "generate_command",
@@ -179,7 +178,7 @@ def success_by_wake(policies: Sequence[Path], wakes: dict[float, Path], episodes
             env = env_for(payload, evaluation_swimmers(episodes), config=config, flow=str(wake))
             res = evaluate(env, module, episodes, seed=seed, keep_trajectories=0)
             seed_of = path.stem.rsplit("_seed", 1)[1] if "_seed" in path.stem else ""
-            rows.append({"policy": record_path(path), "swimmer": payload["sensors"], "seed": seed_of, "re": re,
+            rows.append({"policy": repo_relative(path), "swimmer": payload["sensors"], "seed": seed_of, "re": re,
                          "trained_on": trained_reynolds(payload),
                          "flow": flow_name(str(wake)), "episodes": res.episodes, "success_rate": res.success_rate,
                          "outcomes": res.failure_breakdown()})
