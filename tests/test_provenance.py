@@ -37,7 +37,7 @@ def test_a_clean_then_dirty_checkout(repo):
     head = _git(repo, "rev-parse", "HEAD")
     argv = [str(repo / "recipes" / "x.py"), "--out", str(repo / "results" / "a"), "--episodes", "3", "/elsewhere/f"]
     clean = provenance(argv, root=repo)
-    assert clean == {"argv": ["recipes/x.py", "--out", "results/a", "--episodes", "3", "/elsewhere/f"],
+    assert clean == {"argv": ["recipes/x.py", "--out", "results/a", "--episodes", "3", "<elsewhere>/f"],
                      "git_commit": head, "git_clean": True}
     assert len(clean["git_commit"]) == 40
     (repo / "recipes" / "x.py").write_text("print('changed')\n")
@@ -58,6 +58,9 @@ def test_the_script_is_never_an_absolute_machine_path(monkeypatch, tmp_path):
                                                                               "published"]
     assert relative_argv([str(REPO_ROOT / "recipes" / "evaluate.py")]) == ["recipes/evaluate.py"]
     assert relative_argv(["/usr/lib/python3/site-packages/pytest/__main__.py", "-q"]) == ["__main__.py", "-q"]
+    # other absolute paths outside the checkout: home-relative, else only their name
+    assert relative_argv(["x.py", str(Path.home() / ".cache" / "w"), "/mnt/data/runs"]) == [
+        "x.py", "~/.cache/w", "<elsewhere>/runs"]
     monkeypatch.chdir(tmp_path)  # a relative script seen from elsewhere stays as typed
     assert relative_argv(["recipes/reproduce.py"]) == ["recipes/reproduce.py"]
 

@@ -36,7 +36,8 @@ def _git(root: Path, *args: str) -> str | None:
 
 def _relative(arg: str, root: Path, script: bool = False) -> str:
     """`arg` relative to `root` when it names a path inside it; the script (``argv[0]``) outside it by its name
-    only (never an absolute machine path); anything else as given."""
+    only; another absolute path outside it as ``~/...`` under the home folder, else ``<elsewhere>/<its name>``
+    (never an absolute machine path); anything else as given."""
     path = Path(arg)
     if not (path.is_absolute() or script):
         return arg
@@ -44,7 +45,14 @@ def _relative(arg: str, root: Path, script: bool = False) -> str:
     try:
         return full.resolve().relative_to(root).as_posix()
     except (ValueError, OSError):
-        return path.name if script and path.is_absolute() else arg
+        if not path.is_absolute():
+            return arg
+        if script:
+            return path.name
+        try:  # a user's own folder (the wake cache, say) reads the same for every user
+            return "~/" + path.relative_to(Path.home()).as_posix()
+        except ValueError:  # anywhere else on this machine: only its last part means anything elsewhere
+            return f"<elsewhere>/{path.name}"
 
 
 def repo_relative(path: str | Path, root: Path = REPO_ROOT) -> str:
