@@ -161,7 +161,7 @@ def test_the_evaluate_recipe_writes_json_and_png_beside_the_policy(tmp_path, cap
     assert f"summary: {summary_path}" in printed and f"figure: {figure_path}" in printed
     summary = json.loads(summary_path.read_text())
     assert summary["episodes"] == 12 and summary["task"]["name"] == "published"
-    assert summary["provenance"]["argv"][:2] == ["recipes/evaluate.py", str(policy)]
+    assert summary["provenance"]["argv"][:2] == ["recipes/evaluate.py", "<elsewhere>/policy.pt"]  # outside the checkout
     assert figure_path.stat().st_size > 10_000
 
     assert recipe.main([str(policy), "--episodes", "12", "--out", str(tmp_path / "elsewhere")]) == 0
