@@ -27,3 +27,22 @@ def episodes(n_envs: int = 6, steps: int = 90, episode: int = 30, obs_dim: int =
         ("next", "terminated"): done & ~odd, ("next", "truncated"): done & odd,
         ("next", "observation"): torch.randn(n_envs, steps, obs_dim, generator=g),
         ("collector", "traj_ids"): ids}, [n_envs, steps])
+
+
+def naive_retrace_targets(storage, episode: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``episode``-th stored episode's slots and its Retrace (lambda 1) targets by a plain backward loop from the
+    stored rho, V and V(s_T), with the rewards as the learner sees them, ``(r - shift) * scale``, written out here
+    (not through the memory's own `learner_reward`)."""
+    slots = storage.episode_slots(episode)
+    info = storage.episode_info(episode)
+    fields = storage.replay_fields(slots)
+    rho_bar = fields["importance_weight"].double().clamp(max=1.0)
+    value = fields["state_value"].double()
+    reward = (storage.rows(slots)["reward"].double().flatten() - storage.reward_shift) * storage.reward_scale
+    q = torch.zeros(len(slots), dtype=torch.float64)
+    v_next = info["final_value"] if info["truncated"] else 0.0
+    q_next, rho_next = v_next, 0.0
+    for t in range(len(slots) - 1, -1, -1):
+        q[t] = reward[t] + storage.gamma * (v_next + rho_next * (q_next - v_next))
+        q_next, v_next, rho_next = q[t], value[t], rho_bar[t]
+    return slots, q

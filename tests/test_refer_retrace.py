@@ -5,6 +5,7 @@ import math
 
 import pytest
 import torch
+from synthetic_episodes import naive_retrace_targets  # tests/ is on sys.path (pytest prepends it)
 from tensordict import TensorDict
 
 from navrl.vracer.replay import ReFERReplayBuffer
@@ -105,20 +106,6 @@ def test_hand_computed_through_the_memory(truncated):
     torch.testing.assert_close(q_before, torch.tensor(mc))
 
 
-def _naive_targets(storage, episode):
-    slots = storage.episode_slots(episode)
-    info = storage.episode_info(episode)
-    fields = storage.replay_fields(slots)
-    rho_bar = fields["importance_weight"].double().clamp(max=1.0)
-    value = fields["state_value"].double()
-    reward = storage.rows(slots)["reward"].double().flatten() * storage.reward_scale
-    q = torch.zeros(len(slots), dtype=torch.float64)
-    v_next = info["final_value"] if info["truncated"] else 0.0
-    q_next, rho_next = v_next, 0.0
-    for t in range(len(slots) - 1, -1, -1):
-        q[t] = reward[t] + storage.gamma * (v_next + rho_next * (q_next - v_next))
-        q_next, v_next, rho_next = q[t], value[t], rho_bar[t]
-    return slots, q
 
 
 @pytest.mark.parametrize("block_size", [1, 4, 16])
@@ -142,12 +129,12 @@ def test_blocked_targets_match_naive_under_random_updates(block_size):
             rho = torch.exp(3 * (2 * torch.rand(n, generator=g) - 1))
             storage.write_replay(index, rho, torch.randn(n, generator=g), storage.targets(index))
         for episode in range(storage.num_episodes):
-            slots, q = _naive_targets(storage, episode)
+            slots, q = naive_retrace_targets(storage, episode)
             torch.testing.assert_close(storage.targets(slots).double(), q, rtol=1e-5, atol=1e-5)
     assert storage._episodes_added > storage.num_episodes  # eviction happened
     storage.recompute_all()
     for episode in range(storage.num_episodes):
-        slots, q = _naive_targets(storage, episode)
+        slots, q = naive_retrace_targets(storage, episode)
         torch.testing.assert_close(storage.replay_fields(slots)["retrace_target"].double(), q, rtol=1e-5, atol=1e-5)
 
 
@@ -172,7 +159,7 @@ def test_gamma_one_gives_undiscounted_returns_over_the_longest_episode(truncated
         index = slots[torch.randperm(length, generator=g)[:64]]
         rho = torch.exp(2 * (2 * torch.rand(64, generator=g) - 1))
         storage.write_replay(index, rho, torch.randn(64, generator=g), storage.targets(index))
-        _, q = _naive_targets(storage, 1)
+        _, q = naive_retrace_targets(storage, 1)
         got = storage.targets(slots).double()
         assert torch.isfinite(got).all()
         torch.testing.assert_close(got, q, rtol=1e-5, atol=1e-3)

@@ -13,7 +13,7 @@ from functools import partial
 
 import pytest
 import torch
-from synthetic_episodes import episodes  # tests/ is on sys.path (pytest prepends it)
+from synthetic_episodes import episodes, naive_retrace_targets  # tests/ is on sys.path (pytest prepends it)
 
 from navrl.experiment.config import VRACERConfig, parse_args, smarties_2020, smarties_memory
 from navrl.experiment.factories import observation_dim
@@ -46,27 +46,12 @@ def _buffer(value=None, normalizer=None, **kw) -> ReFERReplayBuffer:
     return ReFERReplayBuffer(800, **{**args, **kw})
 
 
-def _naive_targets(storage, episode: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Retrace (lambda 1) from the stored rho, V, V(s_T), with rewards ``(r - shift) * scale``."""
-    slots = storage.episode_slots(episode)
-    info = storage.episode_info(episode)
-    fields = storage.replay_fields(slots)
-    rho_bar = fields["importance_weight"].double().clamp(max=1.0)
-    value = fields["state_value"].double()
-    reward = (storage.rows(slots)["reward"].double().flatten() - storage.reward_shift) * storage.reward_scale
-    q = torch.zeros(len(slots), dtype=torch.float64)
-    v_next = info["final_value"] if info["truncated"] else 0.0
-    q_next, rho_next = v_next, 0.0
-    for t in range(len(slots) - 1, -1, -1):
-        q[t] = reward[t] + storage.gamma * (v_next + rho_next * (q_next - v_next))
-        q_next, v_next, rho_next = q[t], value[t], rho_bar[t]
-    return slots, q
 
 
 def _assert_targets_are_centred(storage) -> None:
     assert abs(storage.reward_shift) > 1.0, "the test needs rewards whose mean is far from 0"
     for episode in range(storage.num_episodes):
-        slots, q = _naive_targets(storage, episode)
+        slots, q = naive_retrace_targets(storage, episode)
         torch.testing.assert_close(storage.targets(slots).double(), q, rtol=1e-5, atol=1e-5)
 
 
