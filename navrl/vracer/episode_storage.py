@@ -41,7 +41,7 @@ def learner_reward(reward: Tensor, affine: Tensor) -> Tensor:
     pass; so the eager, fused and stacked steps alike).
 
     ``shift`` is 0 unless the memory centres rewards (smarties' standardisation, `ReFERReplayBuffer`'s
-    ``reward_standardisation="smarties"``); ``r - 0`` is exactly ``r``, so the default is ``r * scale`` bit for bit.
+    ``standardisation="smarties"``); ``r - 0`` is exactly ``r``, so the default is ``r * scale`` bit for bit.
     ``affine`` is ``[2]`` for one memory or ``[n, 2]`` per slot (stacked memories)."""
     return (reward - affine[..., 0]) * affine[..., 1]
 
@@ -536,10 +536,7 @@ class EpisodeStorage(Storage):
 
     def reward_rms(self) -> float:
         """Root mean square of the stored rewards (rewards are scaled by its inverse; no mean is subtracted)."""
-        if not self._count:
-            return 1.0
-        total = sum(float(self._rows[r, self._reward_col].double().square().sum()) for r in self._live_ranges())
-        return math.sqrt(total / self._count)
+        return math.sqrt(self.reward_moments()[1])
 
     def reward_moments(self) -> tuple[float, float]:
         """``(E[r], E[r^2])`` of the stored rewards, one per stored transition, accumulated in float64."""
