@@ -221,6 +221,11 @@ def scaled_noise(sensors: Sequence[Sensor], sigma: float, scales: dict[str, floa
     return out
 
 
+def observation_dim(sensors: str | Sequence[Sensor]) -> int:
+    """Size of a sensor set's observation (what a network's input and a memory's rows hold)."""
+    return sum(s.dim for s in resolve_sensors(sensors))
+
+
 def resolve_sensors(sensors: str | Sequence[Sensor], noise: float | None = None) -> list[Sensor]:
     """A sensor set by name or as a list; `noise`, if given, replaces the noise of every flow sensor."""
     if isinstance(sensors, str):

@@ -190,9 +190,9 @@ def smarties_2020(sensors: str, action_dim: int = 1) -> dict:
 
     N and N_min = N follow from the observation's size (`smarties_memory`); C = sqrt(dim A / 2); beta's rate
     0.1 B / N (smarties divides by max(N, stored steps), which exceeds N by less than an episode)."""
-    from envs.navigation.sensors import resolve_sensors
+    from envs.navigation.sensors import observation_dim
 
-    n = smarties_memory(sum(s.dim for s in resolve_sensors(sensors)), action_dim)
+    n = smarties_memory(observation_dim(sensors), action_dim)
     batch = 256
     return {"lr": 1e-4, "memory_size": n, "warmup_frames": n, "frames_per_gradient_step": 1.0, "batch_size": batch,
             "gamma": 0.995, "clip": math.sqrt(action_dim / 2.0), "far_tolerance": 0.1, "anneal": 5e-7,

@@ -13,7 +13,7 @@ import torch
 from torchrl.envs import RewardSum, TransformedEnv
 
 from envs.navigation import NavigationConfig, NavigationEnv
-from envs.navigation.sensors import resolve_sensors
+from envs.navigation.sensors import observation_dim
 from navrl.vracer.episode_storage import EpisodeStorage
 from navrl.vracer.learner import VRACERTrainer
 from navrl.vracer.loss import VRACERLoss
@@ -26,11 +26,6 @@ from .monitor import finished_episodes  # re-exported (its old home); the run la
 
 __all__ = ["check_backend", "finished_episodes", "make_buffer", "make_collector", "make_env", "make_learner",
            "make_network", "make_vracer_learner", "observation_dim"]
-
-
-def observation_dim(sensors: str) -> int:
-    """Size of the observation of a named sensor set (what the network's input and the memory rows hold)."""
-    return sum(s.dim for s in resolve_sensors(sensors))
 
 
 def make_network(cfg: VRACERConfig, device: str | None = None) -> ActorCritic:
