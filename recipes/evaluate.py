@@ -24,14 +24,15 @@ import json
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from envs.navigation import TASKS, NavigationEnv, sensor_set_names, task_record
+from envs.navigation import ARRIVAL_RULES, TASKS, NavigationEnv, sensor_set_names, task_preset, task_record
 from navrl.experiment.checkpoint import CheckpointError
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
-from navrl.experiment.export import env_for, load_policy
+from navrl.experiment.export import env_for, load_policy, task_config
 from navrl.experiment.figures import plot_evaluation
 from navrl.experiment.policies import naive_policy
 from navrl.experiment.provenance import provenance
@@ -89,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="task preset (default: the policy's own task; letter for --policy naive)")
     p.add_argument("--flow", default=None, help="evaluate in another flow: a name (cylinder_re400, double_gyre) or a "
                                                 "navrl HDF5 dataset, e.g. a wake at another Re (default: the task's)")
+    p.add_argument("--arrival", choices=ARRIVAL_RULES, default=None,
+                   help="how arrival is judged: step_end (the position after each step) or segment (anywhere along "
+                        "the step); default: the task's own")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", type=Path, default=None,
                    help="folder for <stem>_evaluation.json and <stem>_trajectories.png (default: the policy's own "
@@ -106,8 +110,10 @@ def main(argv: list[str] | None = None) -> int:
     batch = evaluation_swimmers(args.episodes)  # the episodes depend only on --seed and --episodes
     if args.policy == "naive":
         policy, name = naive_policy(), "naive"
-        env = NavigationEnv(batch, sensors=args.sensors, device=args.device, task=args.task or "letter",
-                                    flow=args.flow)
+        config = task_preset(args.task or "letter")
+        if args.arrival:
+            config = replace(config, arrival=args.arrival)
+        env = NavigationEnv(batch, sensors=args.sensors, device=args.device, config=config, flow=args.flow)
     else:
         if not args.checkpoint:
             p.error("give a CHECKPOINT, or --policy naive")
@@ -117,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         name = f"{payload['sensors']} ({args.checkpoint})"
-        env = env_for(payload, batch, device=args.device, task=args.task, flow=args.flow)
+        config = task_preset(args.task) if args.task else task_config(payload)
+        if args.arrival:
+            config = replace(config, arrival=args.arrival)
+        env = env_for(payload, batch, device=args.device, config=config, flow=args.flow)
 
     start = time.perf_counter()
     result = evaluate(env, policy, args.episodes, seed=args.seed, progress=True)
