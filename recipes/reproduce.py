@@ -52,7 +52,7 @@ from pathlib import Path
 import torch
 
 from envs import FlowField
-from envs.navigation import TASKS, NavigationEnv, task_name
+from envs.navigation import TASKS, NavigationEnv, sensor_set_names, task_name
 from navrl.experiment.config import LETTER_VRACER, VRACERConfig, task_of
 from navrl.experiment.export import export_run_outputs
 from navrl.experiment.monitor import ResumableTensorboardLogger
@@ -97,7 +97,8 @@ FIGURES = ("training_curves", "success_rates", "trajectories", "heading_fields",
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    p.add_argument("--swimmers", nargs="+", default=list(SWIMMERS), choices=SWIMMERS, help="swimmer types")
+    p.add_argument("--swimmers", nargs="+", default=list(SWIMMERS), choices=sensor_set_names(),
+                   help="sensor sets to train (default: the letter's three; any registered set, e.g. track)")
     p.add_argument("--seeds", type=int, default=None, help="seeds per swimmer, 0 … N−1 (default 5; --quick 2)")
     p.add_argument("--first-seed", type=int, default=0, help="first training seed")
     p.add_argument("--episodes", type=int, default=None,

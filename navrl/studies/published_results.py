@@ -18,7 +18,10 @@ LETTER = {"naive": (1.2, "1.2 %"), "flow_blind": (40.0, "nearly 40 %"), "vortici
 #: the published version's success rates (percent): mean and one std over its 5 trainings, 12,500 test episodes
 PUBLISHED = {"naive": (1.3, 0.4), "flow_blind": (39.4, 5.8), "vorticity": (47.2, 8.7), "velocity": (99.9, 0.1)}
 #: how tables and figures name each policy
-LABELS = {"naive": "naive", "flow_blind": "flow-blind", "vorticity": "vorticity", "velocity": "velocity"}
+LABELS = {"naive": "naive", "flow_blind": "flow-blind", "vorticity": "vorticity", "velocity": "velocity",
+          # beyond the letter: sets the study can train too (envs/navigation/sensors.py)
+          "track": "track", "track_vorticity": "track+vort.", "velocity_vorticity": "vel.+vort.",
+          "velocity_gradient": "vel. gradient", "pressure": "pressure", "vorticity_only_now": "vort. now"}
 #: the published version's double-gyre results (percent, mean ± std over its trainings): the naive heading and a
 #: velocity swimmer trained on the gyre
 DOUBLE_GYRE_PUBLISHED = {"naive": (40.9, 1.1), "velocity": (87.4, 3.1)}

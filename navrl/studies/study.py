@@ -250,7 +250,7 @@ def summarize(args: argparse.Namespace, origin: dict, configs: dict[str, list[VR
     where it came from (`origin`: `navrl.experiment.provenance.provenance` of the command, taken as it started;
     ``study.command`` is its ``argv``)."""
     out: Path = args.out
-    order = [n for n in ("naive", *SWIMMERS) if n in table]
+    order = [n for n in ("naive", *SWIMMERS) if n in table]  # the letter's ordering; other sets are listed after
     means = [table[n]["success_mean"] for n in order]
     first = next(iter(configs.values()))
     name = task_name(task)
