@@ -9,7 +9,11 @@ Arguments are a study folder (its `policies/*.pt`) or policy files.  At each σ 
 0.1, 0.2, 0.5) every policy faces the same common evaluation episodes with noise N(0, (σ s_c)²) on each flow
 channel c, s_c = U∞ for u and v and the RMS vorticity for ω (`navrl.studies.noise`).  Writes
 `<out>/noise_runs.csv` (one row per policy and σ), `noise_summary.csv` / `.json` (mean ± std over seeds) and
-`noise_robustness.png`, and prints the table.  A swimmer trained with noise (`--sensor-noise σ`) is kept apart
+`noise_robustness.png`, and prints the table.  ``--on fixes`` puts the noise on the position fixes instead, σ in D
+(Δx, Δy and a ``track`` swimmer's remembered fix; default levels 0, 0.01, 0.02, 0.05, 0.1, 0.2):
+
+    python recipes/noise_robustness.py results/study_track results/study_published/policies/velocity_seed*.pt \
+        --on fixes --out results/noise/fixes  A swimmer trained with noise (`--sensor-noise σ`) is kept apart
 from one trained on exact sensors of the same set: its own curve, labelled with its training σ.
 """
 
@@ -27,7 +31,7 @@ import torch
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.provenance import provenance
 from navrl.studies.figures import fig_noise_robustness
-from navrl.studies.noise import NOISE_LEVELS, noise_sweep, summarize_sweep
+from navrl.studies.noise import FIX_NOISE_LEVELS, NOISE_LEVELS, NOISE_TARGETS, noise_sweep, summarize_sweep
 
 
 def policy_files(sources: list[Path]) -> list[Path]:
@@ -50,7 +54,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sources", nargs="+", type=Path, help="study folders or policy files")
-    p.add_argument("--sigmas", type=float, nargs="+", default=list(NOISE_LEVELS), help="noise levels σ")
+    p.add_argument("--on", choices=NOISE_TARGETS, default="flow",
+                   help="what is noisy: the flow sensors (σ × each channel's scale) or the position fixes (σ in D)")
+    p.add_argument("--sigmas", type=float, nargs="+", default=None,
+                   help="noise levels σ (default: 0 0.02 0.05 0.1 0.2 0.5 on the flow, 0 0.01 0.02 0.05 0.1 0.2 on "
+                        "the fixes)")
     p.add_argument("--episodes", type=int, default=12_500, help="episodes per policy and σ (default %(default)s)")
     p.add_argument("--task", default=None, help="evaluate on this task preset (default: each policy's own)")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="evaluation seed (default: the common one)")
@@ -61,6 +69,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     origin = provenance(argv, script=__file__)  # before any output is written
+    if args.sigmas is None:
+        args.sigmas = list(FIX_NOISE_LEVELS if args.on == "fixes" else NOISE_LEVELS)
     if args.episodes < 1 or any(s < 0 for s in args.sigmas):
         p.error("--episodes must be positive and --sigmas non-negative")
     files = policy_files(args.sources)
@@ -73,7 +83,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         task = task_preset(args.task)
     t = time.perf_counter()
     rows = noise_sweep(files, sorted(args.sigmas), args.episodes, task=task, seed=args.seed,
-                       progress=not args.no_progress, cache=args.cache or out / "cache")
+                       progress=not args.no_progress, cache=args.cache or out / "cache", on=args.on)
     summary = summarize_sweep(rows)
     wall = time.perf_counter() - t
     out.mkdir(parents=True, exist_ok=True)
@@ -98,12 +108,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     cached = sum(bool(r.get("from_cache")) for r in rows)  # their time is an earlier run's
     command = ["recipes/noise_robustness.py", *(sys.argv[1:] if argv is None else argv)]
     (out / "noise_summary.json").write_text(json.dumps(
-        {"command": command, "episodes_per_point": args.episodes, "seed": args.seed, "wall_seconds": wall,
+        {"command": command, "noise_on": args.on, "episodes_per_point": args.episodes, "seed": args.seed,
+         "wall_seconds": wall,
          "points_read_from_cache": cached,
          "summary": summary, "runs": rows, "provenance": origin}, indent=2))
     folders = ", ".join(dict.fromkeys(str(f.parent) for f in files))  # not every file: a glob can be long
     fig_noise_robustness(summary, f"{args.episodes:,} episodes per point; {len(files)} policies from "
-                                  f"{folders}").savefig(
+                                  f"{folders}", on=args.on).savefig(
         out / "noise_robustness.png", dpi=110)
     width = max(12, *(len(r["label"]) for r in summary))
     print(f"\n{'swimmer':{width}s} {'sigma':>6s} {'success (mean ± std over seeds)':>32s}  monotone")

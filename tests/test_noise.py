@@ -145,3 +145,29 @@ def test_a_run_trained_with_noise_records_it_in_its_policy_and_checkpoint(tmp_pa
         assert load_checkpoint(run / name)["policy"]["sensor_noise"] == 0.1, name
     payload = load_checkpoint(run / "policy.pt")["policy"]
     assert trained_noise(run / "policy.pt", payload) == 0.1
+
+
+def test_fix_noise_perturbs_every_position_fix_and_no_flow_sensor():
+    from envs.navigation import fix_noise
+    from envs.navigation.sensors import PreviousFix
+
+    sensors = fix_noise([RelativePosition(), PreviousFix(), FlowProbe(("u", "v"))], 0.05)
+    assert sensors[0].noise == 0.05 and sensors[1].noise == (0.05, 0.05, 0.0, 0.0) and sensors[2].noise == 0.0
+    with pytest.raises(ValueError, match="non-negative"):
+        fix_noise([RelativePosition()], -0.1)
+
+
+def test_a_sweep_on_the_fixes_reaches_the_flow_blind_swimmer_and_the_flow_sweep_does_not():
+    """Position-fix noise changes what every swimmer senses, the flow-blind one's Δx, Δy too (its row is measured,
+    not repeated), in D (``noise_std`` says {"fix": σ}); the flow sweep leaves the flow-blind swimmer exact."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "results/study_published/policies/flow_blind_seed0.pt"  # ~22 %
+    fixes = noise_sweep([path], (0.0, 2.0), episodes=256, progress=False, on="fixes")
+    flow = noise_sweep([path], (0.0, 2.0), episodes=256, progress=False)
+    assert fixes[1]["noise_std"] == {"fix": 2.0} and not fixes[1]["noise_free_sensors"]
+    assert fixes[1]["noise_on"] == "fixes" and flow[1]["noise_free_sensors"]
+    assert flow[0]["outcomes"] == flow[1]["outcomes"] == fixes[0]["outcomes"]
+    assert fixes[1]["outcomes"] != fixes[0]["outcomes"]  # noise of 2 D on Δx, Δy changes where episodes end
+    with pytest.raises(ValueError, match="on must be one of"):
+        noise_sweep([path], (0.0,), episodes=8, progress=False, on="heading")

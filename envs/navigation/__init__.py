@@ -10,6 +10,7 @@ from .sensors import (
     RelativePosition,
     Sensor,
     SensorReading,
+    fix_noise,
     register_sensor_set,
     sensor_set_names,
     track_flow_estimate,
@@ -43,4 +44,5 @@ __all__ = [
     "register_sensor_set",
     "sensor_set_names",
     "track_flow_estimate",
+    "fix_noise",
 ]

@@ -66,6 +66,10 @@ class Sensor:
     ``uses_previous`` sensors included (a sensor that re-reads ω_{n−1}, not one that remembers its noisy reading).
     """
 
+    #: whether the sensor reads a position fix of the swimmer (Δx, Δy to the target, now or remembered): the
+    #: outputs `fix_noise` perturbs
+    reads_fix: bool = False
+
     def __init__(
         self,
         name: str,
@@ -121,6 +125,8 @@ def _check_noise(noise: float | Sequence[float], dim: int, name: str) -> float |
 class RelativePosition(Sensor):
     """Δx, Δy = X_target − X_n: the letter's baseline cue, in every sensor set."""
 
+    reads_fix = True
+
     def __init__(self, noise: float = 0.0) -> None:
         super().__init__("relative_position", 2, noise=noise, labels=("dx", "dy"))
 
@@ -157,6 +163,8 @@ class PreviousFix(Sensor):
     At n = 0 there is no previous step: the previous fix is the start and the heading's (cos, sin) is (0, 0), so that
     the estimate is exactly 0 there (the swimmer knows it has not moved yet).  ``noise`` (in D) applies to the fix,
     drawn afresh each step (as every sensor's); the heading is the swimmer's own command and stays exact."""
+
+    reads_fix = True
 
     def __init__(self, noise: float = 0.0) -> None:
         noise = (noise, noise, 0.0, 0.0) if isinstance(noise, int | float) else noise
@@ -219,6 +227,15 @@ def scaled_noise(sensors: Sequence[Sensor], sigma: float, scales: dict[str, floa
             raise KeyError(f"no noise scale for channels {missing}; scales given for {sorted(scales)}")
         out.append(s.with_noise(tuple(sigma * scales[c] for c in s.channels)))
     return out
+
+
+def fix_noise(sensors: Sequence[Sensor], sigma: float) -> list[Sensor]:
+    """The sensors with Gaussian noise of std σ (in D, the task's length unit) on every position fix they read
+    (`RelativePosition`'s Δx, Δy; `PreviousFix`'s remembered fix, not its heading); flow sensors stay as they are.
+    A GPS-like fix error, where `scaled_noise` is a flow-probe error."""
+    if sigma < 0:
+        raise ValueError(f"sigma must be non-negative, got {sigma}")
+    return [s.with_noise(sigma) if s.reads_fix else s for s in sensors]
 
 
 def observation_dim(sensors: str | Sequence[Sensor]) -> int:

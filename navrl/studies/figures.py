@@ -397,12 +397,13 @@ def fig_wake_share(rows: list[dict]) -> Figure:
     return fig
 
 
-def fig_noise_robustness(summary: list[dict], title: str = "") -> Figure:
+def fig_noise_robustness(summary: list[dict], title: str = "", on: str = "flow") -> Figure:
     """Success against sensor-noise level σ (`navrl.studies.noise`): per swimmer the 5-seed mean ± std as a line
-    and band, each seed thin; σ on a symlog axis so σ = 0 shows."""
+    and band, each seed thin; σ on a symlog axis so σ = 0 shows; `on` says what the noise was on (its x label)."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    colors = {"flow_blind": "#7570b3", "vorticity": "#e6ab02", "velocity": "#1b9e77"}
+    colors = {"flow_blind": "#7570b3", "vorticity": "#e6ab02", "velocity": "#1b9e77", "track": "#d95f02",
+              "track_vorticity": "#e7298a"}
     for i, label in enumerate(dict.fromkeys(r["label"] for r in summary)):  # `summarize_sweep`'s groups
         rows = sorted((r for r in summary if r["label"] == label), key=lambda r: r["sigma"])
         swimmer, trained = rows[0]["swimmer"], rows[0]["trained_sigma"]
@@ -421,8 +422,8 @@ def fig_noise_robustness(summary: list[dict], title: str = "") -> Figure:
         ax.fill_between(sig, mean - std, mean + std, color=c, alpha=0.18)
         name = LABELS.get(swimmer, swimmer) + (f", trained at σ = {trained:g}" if trained else "")
         ax.plot(sig, mean, style, lw=1.8, ms=4, color=c, label=f"{name} ({rows[0]['runs']} seeds)")
-    ax.set_xscale("symlog", linthresh=0.02)
-    ax.set_xlabel("noise σ (× U∞ on u, v; × RMS ω on ω)")
+    ax.set_xscale("symlog", linthresh=0.01 if on == "fixes" else 0.02)
+    ax.set_xlabel("noise σ on the position fixes (D)" if on == "fixes" else "noise σ (× U∞ on u, v; × RMS ω on ω)")
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 101)
     ax.set_title(title or "success against sensor noise", fontsize=9)

@@ -10,6 +10,10 @@ marked ``noise_free_sensors``.  Each row also carries ``trained_sigma``, the σ 
 (``label``: ``velocity`` and ``velocity, trained at σ 0.1``), so one sweep answers whether training with noise buys
 robustness.  A curve is called monotone when success never rises by more than its binomial
 standard error between consecutive levels (more noise should not help).
+
+``on="fixes"`` sweeps the other error a swimmer can have: Gaussian noise of std σ D on every position fix it reads
+(`envs.navigation.sensors.fix_noise`: Δx, Δy, and the remembered previous fix of a ``track`` swimmer), flow sensors
+exact; every swimmer is affected then, the flow-blind one too.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from envs.navigation import NavigationConfig, NavigationEnv, task_numbers
+from envs.navigation import NavigationConfig, NavigationEnv, fix_noise, task_numbers
 from envs.navigation.flows import channel_scales
 from navrl.experiment.config import EVAL_SEED
 from navrl.experiment.evaluation import evaluate, evaluation_swimmers
@@ -30,10 +34,15 @@ from navrl.experiment.export import env_for, load_policy, task_config
 
 from .study import mean_std
 
-__all__ = ["NOISE_LEVELS", "monotone", "noise_sweep", "summarize_sweep", "sweep_label", "trained_noise"]
+__all__ = ["FIX_NOISE_LEVELS", "NOISE_LEVELS", "NOISE_TARGETS", "monotone", "noise_sweep", "summarize_sweep",
+           "sweep_label", "trained_noise"]
 
 #: the noise levels σ of the sweep (× each channel's scale)
 NOISE_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.5)
+#: the levels of a sweep over position-fix noise (σ in D)
+FIX_NOISE_LEVELS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
+#: what a sweep perturbs: the flow sensors (σ × each channel's scale) or the position fixes (σ in D)
+NOISE_TARGETS = ("flow", "fixes")
 
 
 def _swimmer_seed(path: Path, payload: dict) -> tuple[str, str]:
@@ -72,6 +81,7 @@ def noise_sweep(
     seed: int = EVAL_SEED,
     progress: bool = True,
     cache: Path | None = None,
+    on: str = "flow",
 ) -> list[dict]:
     """One row per (policy file, σ): swimmer, seed, σ, success rate, the outcome fractions and the noise stds used.
 
@@ -83,13 +93,15 @@ def noise_sweep(
         raise ValueError("no policy files given")
     if episodes < 1 or not sigmas or any(s < 0 for s in sigmas):
         raise ValueError("need episodes >= 1 and non-negative noise levels")
+    if on not in NOISE_TARGETS:
+        raise ValueError(f"on must be one of {NOISE_TARGETS}, got {on!r}")
     rows: list[dict] = []
     bar = tqdm(total=len(policies) * len(sigmas), desc="noise sweep", unit="point", disable=not progress)
     for path in map(Path, policies):
         module, payload = load_policy(path)
         config = task if task is not None else task_config(payload)
         trained = trained_noise(path, payload)  # a property of the file, so also set on rows read back
-        keys = {sigma: _cache_file(cache, path, sigma, episodes, seed, config) for sigma in sigmas}
+        keys = {sigma: _cache_file(cache, path, sigma, episodes, seed, config, on) for sigma in sigmas}
         if cache is not None and all(k.exists() for k in keys.values()):
             rows += [{**json.loads(keys[sigma].read_text()), "trained_sigma": trained, "from_cache": True}
                      for sigma in sigmas]
@@ -100,19 +112,22 @@ def noise_sweep(
         clean = evaluate(env0, module, episodes, seed=seed, keep_trajectories=0)
         fixed = {"start": clean.start, "target": clean.target, "start_time": clean.start_time}
         scales = channel_scales(env0.flow, config.area)
-        senses_flow = any(s.senses_flow for s in env0.sensors)
+        affected = any(s.reads_fix if on == "fixes" else s.senses_flow for s in env0.sensors)
         for sigma in sigmas:
-            if sigma == 0 or not senses_flow:
+            if sigma == 0 or not affected:
                 res = clean
             else:
-                env = NavigationEnv(env0.batch_size[0], sensors=payload["sensors"], config=config,
-                                            flow=env0.flow, relative_noise=sigma)
+                noisy = ({"sensors": fix_noise(env0.sensors, sigma)} if on == "fixes"
+                         else {"sensors": payload["sensors"], "relative_noise": sigma})
+                env = NavigationEnv(env0.batch_size[0], config=config, flow=env0.flow, **noisy)
                 res = evaluate(env, module, episodes, seed=seed, keep_trajectories=0, fixed=fixed)
-            used = {c: sigma * scales[c] for s in env0.sensors for c in s.channels}
+            used = ({"fix": sigma} if on == "fixes" else
+                    {c: sigma * scales[c] for s in env0.sensors for c in s.channels})
             rows.append({"policy": str(path), "swimmer": swimmer, "seed": run_seed, "sigma": float(sigma),
                          "episodes": res.episodes, "success_rate": res.success_rate,
                          "outcomes": res.failure_breakdown(), "noise_std": used,
-                         "noise_free_sensors": not senses_flow, "trained_sigma": trained, "from_cache": False})
+                         "noise_free_sensors": not affected, "noise_on": on, "trained_sigma": trained,
+                         "from_cache": False})
             if cache is not None:
                 keys[sigma].parent.mkdir(parents=True, exist_ok=True)
                 keys[sigma].write_text(json.dumps(rows[-1]))
@@ -122,10 +137,11 @@ def noise_sweep(
 
 
 def _cache_file(cache: Path | None, policy: Path, sigma: float, episodes: int, seed: int,
-                config: NavigationConfig) -> Path:
+                config: NavigationConfig, on: str = "flow") -> Path:
     if cache is None:
         return Path()
-    digest = hashlib.sha1(f"{policy.resolve()}|{episodes}|{seed}|{task_numbers(config)}".encode()).hexdigest()[:12]
+    key = f"{policy.resolve()}|{episodes}|{seed}|{task_numbers(config)}" + ("" if on == "flow" else f"|{on}")
+    digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     return Path(cache) / f"{policy.stem}_sigma{sigma:g}_{digest}.json"
 
 
