@@ -62,3 +62,39 @@ def test_fix_noise_applies_to_both_fixes_and_not_to_the_heading():
     assert (a[:, 4:] == b[:, 4:]).all()  # the heading is the swimmer's own command
     spread = (a[:, :4] - b[:, :4]).std()
     assert 0.03 < float(spread) < 0.08
+
+
+
+def test_a_track_swimmers_heading_field_is_drawn_after_one_step_of_its_own(tmp_path):
+    """At n = 0 a track swimmer knows no flow; its heading field starts each grid swimmer at t − Δt, steps once with
+    the policy, and draws the heading there at t: the positions are where that step took them (checked against
+    the env stepped by hand), and the velocity swimmer's field stays on the grid."""
+    import numpy as np
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from navrl.experiment.export import export_policy, load_policy
+    from navrl.experiment.figures import heading_field
+    from navrl.vracer.networks import make_actor_critic
+
+    def policy(sensors: str, dim: int):
+        config = NavigationEnv(1, sensors=sensors).config
+        return load_policy(export_policy(tmp_path / f"{sensors}.pt", make_actor_critic(dim, 1).net, {}, sensors,
+                                         config))[0], config
+
+    torch.manual_seed(0)
+    track, config = policy("track", 6)
+    xx, yy, _ = heading_field(track, "track", t=1.2, shape=(3, 4))
+    gx, gy, _ = heading_field(track, "track", t=1.2, shape=(3, 4), warmup_steps=0)
+    env = NavigationEnv(12, sensors="track", config=config, compile_flow=False)
+    grid = torch.tensor(np.column_stack([gx.ravel(), gy.ravel()]), dtype=torch.float32)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        td = env.reset(TensorDict({"start": grid, "target": torch.tensor((5.0, 2.05)).expand(12, 2).clone(),
+                                   "start_time": torch.full((12, 1), 1.2 - config.dt)}, [12]))
+        after = env.step(track(td))["next"]["position"]
+    assert np.allclose(xx.ravel(), after[:, 0].numpy(), atol=1e-5)
+    assert np.allclose(yy.ravel(), after[:, 1].numpy(), atol=1e-5)
+    assert not np.allclose(xx, gx)
+    velocity, _ = policy("velocity", 4)
+    vx, vy, _ = heading_field(velocity, "velocity", t=1.2, shape=(3, 4))
+    assert np.array_equal(vx, gx) and np.array_equal(vy, gy)

@@ -32,11 +32,18 @@ def heading_field(
     t: float = 0.0,
     shape: tuple[int, int] = (25, 33),
     env_kwargs: dict | None = None,
+    warmup_steps: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The policy's mean heading at a grid of positions for one target at flow time t: (x, y, θ) arrays.
 
     Each grid point is a swimmer starting there at time t, so it senses exactly what the env would show it.
     Points inside the cylinder come back as NaN.
+
+    A swimmer that remembers its track (a sensor with ``uses_track``: ``track``, ``track_vorticity``) knows nothing
+    of the flow before its first step, so its field at n = 0 is its blind first guess.  With ``warmup_steps`` k
+    (default: 1 for such sensor sets, else 0) each swimmer starts at its grid point at t − kΔt, swims k steps with
+    the policy's own heading, and the field is its heading at time t where those steps took it (x, y are then
+    those positions, no longer a grid); a swimmer whose episode ended on the way is NaN.
     """
     ny, nx = shape
     env0 = NavigationEnv(1, sensors=sensors, **(env_kwargs or {}))
@@ -49,11 +56,22 @@ def heading_field(
     n = pts.shape[0]
     env = NavigationEnv(n, sensors=sensors, flow=env0.flow, config=env0.config, compile_flow=False)
     # eager: a flow handed in may be a compiled one (a run's evaluation env), and this grid's size is not its batch
-    with torch.compiler.set_stance("force_eager"), set_exploration_type(ExplorationType.DETERMINISTIC):
+    if warmup_steps is None:
+        warmup_steps = int(any(sensor.uses_track for sensor in env.sensors))
+    inside = np.hypot(xx, yy) < env.config.cylinder_radius
+    with (torch.compiler.set_stance("force_eager"), set_exploration_type(ExplorationType.DETERMINISTIC),
+          torch.no_grad()):
         td = env.reset(TensorDict({"start": pts, "target": torch.tensor(target).expand(n, 2).clone(),
-                                   "start_time": torch.full((n, 1), float(t))}, [n]))
+                                   "start_time": torch.full((n, 1), float(t) - warmup_steps * env.config.dt)}, [n]))
+        ended = torch.zeros(n, dtype=torch.bool)
+        for _ in range(warmup_steps):
+            td = env.step(policy(td))["next"]
+            ended |= td["done"].reshape(n).cpu()
         theta = policy(td)["action"].reshape(ny, nx).cpu().numpy().astype(float)
-    theta[np.hypot(xx, yy) < env.config.cylinder_radius] = np.nan
+        if warmup_steps:
+            xx, yy = (td["position"][:, i].reshape(ny, nx).cpu().numpy().astype(float) for i in (0, 1))
+            theta[ended.reshape(ny, nx).numpy()] = np.nan
+    theta[inside] = np.nan
     return xx, yy, theta
 
 
