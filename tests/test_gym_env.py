@@ -14,11 +14,11 @@ import envs  # noqa: F401  (registers navrl/CylinderWake-v0)
 from envs.navigation import NavigationEnv
 
 
-@pytest.mark.parametrize("sensors", ["flow_blind", "vorticity", "velocity"])
+@pytest.mark.parametrize("sensors", ["flow_blind", "vorticity", "velocity", "track", "track_vorticity"])
 def test_passes_the_gymnasium_checker(sensors):
     env = gym.make("navrl/CylinderWake-v0", sensors=sensors)
     check_env(env.unwrapped, skip_render_check=True)
-    assert env.observation_space.shape == ({"flow_blind": 2}.get(sensors, 4),)
+    assert env.observation_space.shape == ({"flow_blind": 2, "track": 6, "track_vorticity": 8}.get(sensors, 4),)
 
 
 def test_final_info_reports_the_outcome():
