@@ -1,0 +1,44 @@
+"""`recipes/combine_studies.py`: several studies of one task in one table and figure."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def _recipe():
+    path = Path(__file__).resolve().parents[1] / "recipes" / "combine_studies.py"
+    spec = importlib.util.spec_from_file_location("combine_studies_recipe", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _study(folder: Path, task: str, swimmers: dict[str, float]) -> Path:
+    folder.mkdir(parents=True)
+    table = {n: {"runs": 5, "episodes": 12500, "success_mean": m, "success_std": 0.01} for n, m in swimmers.items()}
+    (folder / "summary.json").write_text(json.dumps({"study": {"task": {"name": task}}, "swimmers": table}))
+    return folder
+
+
+def test_each_swimmer_comes_from_the_first_study_that_has_it_and_tasks_must_agree(tmp_path):
+    recipe = _recipe()
+    first = _study(tmp_path / "a", "published", {"naive": 0.004, "flow_blind": 0.2, "velocity": 0.997})
+    second = _study(tmp_path / "b", "published", {"naive": 0.5, "track": 0.6})
+    assert recipe.main([str(first), str(second), "--out", str(tmp_path / "out")]) == 0
+    with open(tmp_path / "out" / "swimmers.csv", newline="") as fh:
+        rows = {r["swimmer"]: r for r in csv.DictReader(fh)}
+    assert list(rows) == ["naive", "flow_blind", "velocity", "track"]
+    assert rows["naive"]["success_mean_percent"] == "0.40" and rows["naive"]["study"] == first.as_posix()
+    assert rows["track"]["study"] == second.as_posix() and rows["track"]["published_mean_percent"] == ""
+    assert rows["flow_blind"]["published_mean_percent"] == "39.4"
+    assert (tmp_path / "out" / "success_rates.png").stat().st_size > 10_000
+    letter = _study(tmp_path / "c", "letter", {"track": 0.1})
+    with pytest.raises(SystemExit, match="letter task"):
+        recipe.main([str(first), str(letter), "--out", str(tmp_path / "out2")])
