@@ -304,7 +304,9 @@ def test_a_real_ctrl_c_finishes_the_batch_saves_and_prints_the_command_that_cont
     through the recipe itself: exit 130, no traceback, a checkpoint saved at the end of the batch; the printed
     command, run as printed, continues the run to its budget."""
     script = "recipes/train_velocity.py"
-    args = [*TINY_FLAGS, "--workers", "1", "--episodes", "200", "--out-dir", str(tmp_path), "--name", "r"]
+    # a budget far beyond the first checkpoint, so that the run cannot finish between the poll that sees that
+    # checkpoint and the signal (with 200 episodes an idle machine sometimes did: exit 0, nothing to continue)
+    args = [*TINY_FLAGS, "--workers", "1", "--episodes", "1000", "--out-dir", str(tmp_path), "--name", "r"]
     proc = subprocess.Popen([sys.executable, script, *args], env=ENV, cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     ckpt = tmp_path / "r" / "checkpoint.pt"
@@ -325,4 +327,4 @@ def test_a_real_ctrl_c_finishes_the_batch_saves_and_prints_the_command_that_cont
                           text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
-    assert summary["resumes"] == 1 and summary["episodes"] >= 200 and summary["collector_restarts"] == 0
+    assert summary["resumes"] == 1 and summary["episodes"] >= 1000 and summary["collector_restarts"] == 0
