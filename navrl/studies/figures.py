@@ -124,7 +124,7 @@ def fig_success_rates(table: dict[str, dict], task: str = "published") -> Figure
     plt = pyplot()
     names = list(table)
     letter, published = letter_for(task), published_for(task)
-    fig, ax = plt.subplots(figsize=(max(6.4, 1.45 * len(names)), 4.2))  # room for each bar's two-line label
+    fig, ax = plt.subplots(figsize=(max(6.4, 1.75 * len(names)), 4.2))  # room for each bar's two-line label
     xs = np.arange(len(names))
     means = [100 * table[n]["success_mean"] for n in names]
     stds = [100 * (table[n]["success_std"] or 0.0) for n in names]
