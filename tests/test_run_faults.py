@@ -304,11 +304,13 @@ def test_a_real_ctrl_c_finishes_the_batch_saves_and_prints_the_command_that_cont
     through the recipe itself: exit 130, no traceback, a checkpoint saved at the end of the batch; the printed
     command, run as printed, continues the run to its budget."""
     script = "recipes/train_velocity.py"
-    # a budget far beyond the first checkpoint, so that the run cannot finish between the poll that sees that
-    # checkpoint and the signal (with 200 episodes an idle machine sometimes did: exit 0, nothing to continue)
-    args = [*TINY_FLAGS, "--workers", "1", "--episodes", "1000", "--out-dir", str(tmp_path), "--name", "r"]
+    args = [*TINY_FLAGS, "--workers", "1", "--episodes", "200", "--out-dir", str(tmp_path), "--name", "r"]
+    # SIGINT as a terminal's foreground process has it: a suite started in the background by a shell without job
+    # control (`.ci/run &`) runs with SIGINT ignored, which its children would inherit (the run then never sees
+    # the Ctrl-C: exit 0, nothing on stderr)
     proc = subprocess.Popen([sys.executable, script, *args], env=ENV, cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     ckpt = tmp_path / "r" / "checkpoint.pt"
     _wait_for(lambda: _episodes_saved(ckpt) >= 50, proc)
     os.killpg(proc.pid, signal.SIGINT)
@@ -327,4 +329,4 @@ def test_a_real_ctrl_c_finishes_the_batch_saves_and_prints_the_command_that_cont
                           text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
-    assert summary["resumes"] == 1 and summary["episodes"] >= 1000 and summary["collector_restarts"] == 0
+    assert summary["resumes"] == 1 and summary["episodes"] >= 200 and summary["collector_restarts"] == 0
