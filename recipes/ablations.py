@@ -42,7 +42,7 @@ from navrl.studies.ablations import (
     wake_share,
 )
 from navrl.studies.figures import fig_ablation_curves, fig_wake_share
-from navrl.studies.published_results import LABELS, PUBLISHED
+from navrl.studies.published_results import PUBLISHED, swimmer_label
 
 ROOT = Path(__file__).resolve().parents[1]
 #: where a flow ablation's wake is generated: None for the wake cache (`envs.flow.wakes.wake_cache`)
@@ -207,7 +207,7 @@ def wake_table(results: Path, origin: dict) -> int:
                 f" ± {r['success_std_percent']:.1f}" if r["success_std_percent"] is not None else "") + " %" + (
                 f" ({r['runs']} seeds)" if r["trained_on"] == "same" and r["re"] != 400.0 and r["runs"] != 5 else ""))
         m, s = PUBLISHED[key[0]]
-        print(f"| {LABELS.get(key[0], key[0])} | {how.get(key[1], key[1])} | " + " | ".join(cells) +
+        print(f"| {swimmer_label(key[0])} | {how.get(key[1], key[1])} | " + " | ".join(cells) +
               f" | {m:.1f} ± {s:.1f} % |")
     print(f"wrote {out}/wake_share.csv, wake_share.json, figures/wake_share.png")
     return 0

@@ -5,22 +5,21 @@ the track swimmers trained beside them.
         --out results/study_track/with_published
 
 Reads each study's `summary.json` (`recipes/reproduce.py` writes it), keeps each swimmer from the first study that
-has it (the naive row from the first), and writes `<out>/swimmers.csv` (mean ± std over seeds, the published value
-where the texts give one, which study each row comes from) and `<out>/success_rates.png` (the study's figure (b)
+has it (the naive row from the first), and writes `<out>/swimmers.csv` (the study's own table, `swimmers.csv`, with
+a last column saying which study each row comes from) and `<out>/success_rates.png` (the study's figure (b)
 over all of them).  Studies of different tasks are refused: their numbers do not share a scale.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
 
 from navrl.experiment.provenance import provenance
 from navrl.studies.figures import fig_success_rates
-from navrl.studies.published_results import published_for
+from navrl.studies.study import write_swimmers_table
 
 
 def combined_table(studies: list[Path]) -> tuple[dict[str, dict], dict[str, str], str]:
@@ -49,17 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     origin = provenance(argv, script=__file__)
     table, source, task = combined_table(args.studies)
-    published = published_for(task)
     args.out.mkdir(parents=True, exist_ok=True)
-    with open(args.out / "swimmers.csv", "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["swimmer", "runs", "evaluation_episodes", "success_mean_percent", "success_std_percent",
-                    "published_mean_percent", "published_std_percent", "study"])
-        for name, row in table.items():
-            std = row["success_std"]
-            pm, ps = published.get(name, ("", ""))
-            w.writerow([name, row["runs"], row["episodes"], f"{100 * row['success_mean']:.2f}",
-                        "" if std is None else f"{100 * std:.2f}", pm, ps, source[name]])
+    write_swimmers_table(args.out / "swimmers.csv", table, task, source)
     fig = fig_success_rates(table, task)
     fig.text(0.005, 0.005, " ".join(origin["argv"]) + f"  (commit {str(origin['git_commit'])[:7]})", fontsize=5,
              color="0.4")

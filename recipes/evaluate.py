@@ -108,12 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
 
     batch = evaluation_swimmers(args.episodes)  # the episodes depend only on --seed and --episodes
+    payload = None
     if args.policy == "naive":
         policy, name = naive_policy(), "naive"
-        config = task_preset(args.task or "letter")
-        if args.arrival:
-            config = replace(config, arrival=args.arrival)
-        env = NavigationEnv(batch, sensors=args.sensors, device=args.device, config=config, flow=args.flow)
     else:
         if not args.checkpoint:
             p.error("give a CHECKPOINT, or --policy naive")
@@ -123,9 +120,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {e}", file=sys.stderr)
             return 2
         name = f"{payload['sensors']} ({args.checkpoint})"
-        config = task_preset(args.task) if args.task else task_config(payload)
-        if args.arrival:
-            config = replace(config, arrival=args.arrival)
+    # the task: the named preset, else the policy's own (the letter's for the naive heading); then --arrival
+    config = task_preset(args.task) if args.task else task_config(payload) if payload else task_preset("letter")
+    if args.arrival:
+        config = replace(config, arrival=args.arrival)
+    if payload is None:
+        env = NavigationEnv(batch, sensors=args.sensors, device=args.device, config=config, flow=args.flow)
+    else:
         env = env_for(payload, batch, device=args.device, config=config, flow=args.flow)
 
     start = time.perf_counter()

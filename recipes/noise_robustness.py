@@ -9,12 +9,14 @@ Arguments are a study folder (its `policies/*.pt`) or policy files.  At each σ 
 0.1, 0.2, 0.5) every policy faces the same common evaluation episodes with noise N(0, (σ s_c)²) on each flow
 channel c, s_c = U∞ for u and v and the RMS vorticity for ω (`navrl.studies.noise`).  Writes
 `<out>/noise_runs.csv` (one row per policy and σ), `noise_summary.csv` / `.json` (mean ± std over seeds) and
-`noise_robustness.png`, and prints the table.  ``--on fixes`` puts the noise on the position fixes instead, σ in D
-(Δx, Δy and a ``track`` swimmer's remembered fix; default levels 0, 0.01, 0.02, 0.05, 0.1, 0.2):
+`noise_robustness.png`, and prints the table.  A swimmer trained with noise (`--sensor-noise σ`) is kept apart
+from one trained on exact sensors of the same set: its own curve, labelled with its training σ.
+
+``--on fixes`` puts the noise on the position fixes instead, σ in D (Δx, Δy and a ``track`` swimmer's remembered
+fix; default levels 0, 0.01, 0.02, 0.05, 0.1, 0.2), every swimmer affected, the flow-blind one too:
 
     python recipes/noise_robustness.py results/study_track results/study_published/policies/velocity_seed*.pt \
-        --on fixes --out results/noise/fixes  A swimmer trained with noise (`--sensor-noise σ`) is kept apart
-from one trained on exact sensors of the same set: its own curve, labelled with its training σ.
+        --on fixes --out results/noise/fixes
 """
 
 from __future__ import annotations

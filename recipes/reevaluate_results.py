@@ -111,9 +111,9 @@ def wakes_needed(item: Item) -> list[WakeSpec]:
     return [s for s in specs if s is not None and not s.shipped and not wake_file(s).is_file()]
 
 
-def reevaluate(item: Item, threads: int, commit: str | None) -> dict:
-    """Run `evaluate.py` on the item as a reader would; its row of the table."""
-    missing = [s.name for s in wakes_needed(item)]
+def reevaluate(item: Item, threads: int, commit: str | None, missing: list[WakeSpec]) -> dict:
+    """Run `evaluate.py` on the item as a reader would (it generates the `missing` wakes first); its row of the
+    table."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "evaluation.json"
         cmd = [sys.executable, str(ROOT / "recipes" / "evaluate.py"), str(ROOT / item.policy), "--no-write",
@@ -129,7 +129,7 @@ def reevaluate(item: Item, threads: int, commit: str | None) -> dict:
             "committed_percent": round(100 * item.committed, 2), "reevaluated_percent": round(100 * rate, 2),
             "difference_points": round(diff, 2), "within_tolerance": abs(diff) <= TOLERANCE_POINTS,
             "seconds": round(seconds, 1), "load_average": round(os.getloadavg()[0], 2),
-            "wakes_generated": " ".join(missing), "commit": commit or ""}
+            "wakes_generated": " ".join(spec.name for spec in missing), "commit": commit or ""}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     todo = [i for i in items if i.key not in rows and not (args.skip_missing_wakes and missing[i.key])]
     out.mkdir(parents=True, exist_ok=True)
     for item in tqdm(todo, desc="re-evaluating", unit="policy"):
-        row = reevaluate(item, args.threads, origin.get("git_commit"))
+        row = reevaluate(item, args.threads, origin.get("git_commit"), missing[item.key])
         rows[item.key] = row
         tqdm.write(f"{row['folder']:40s} {Path(row['policy']).name:26s} committed {row['committed_percent']:6.2f} %"
                    f"  now {row['reevaluated_percent']:6.2f} %  ({row['difference_points']:+.2f})  "

@@ -37,8 +37,15 @@ def test_each_swimmer_comes_from_the_first_study_that_has_it_and_tasks_must_agre
     assert list(rows) == ["naive", "flow_blind", "velocity", "track"]
     assert rows["naive"]["success_mean_percent"] == "0.40" and rows["naive"]["study"] == first.as_posix()
     assert rows["track"]["study"] == second.as_posix() and rows["track"]["published_mean_percent"] == ""
-    assert rows["flow_blind"]["published_mean_percent"] == "39.4"
+    assert rows["flow_blind"]["published_mean_percent"] == "39.4" and rows["flow_blind"]["letter_percent"] == "40.0"
+    assert rows["flow_blind"]["difference_in_published_std"] == f"{(20.0 - 39.4) / 5.8:.2f}"  # the study's own table
     assert (tmp_path / "out" / "success_rates.png").stat().st_size > 10_000
     letter = _study(tmp_path / "c", "letter", {"track": 0.1})
     with pytest.raises(SystemExit, match="letter task"):
         recipe.main([str(first), str(letter), "--out", str(tmp_path / "out2")])
+
+
+def test_a_swimmer_without_a_label_is_named_by_its_sensor_set():
+    from navrl.studies.published_results import swimmer_label
+
+    assert swimmer_label("flow_blind") == "flow-blind" and swimmer_label("velocity_gradient") == "velocity-gradient"

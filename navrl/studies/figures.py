@@ -29,7 +29,7 @@ from navrl.experiment.figures import plot_heading_field
 from navrl.experiment.monitor import EpisodeRecord
 from navrl.planning import cylinder_of, extract_path
 
-from .published_results import LABELS, LETTER, PUBLISHED, letter_for, published_for
+from .published_results import LETTER, PUBLISHED, letter_for, published_for, swimmer_label
 from .wake_analysis import WAKE_BAND
 
 if TYPE_CHECKING:
@@ -82,7 +82,7 @@ def fig_training_curves(records: dict[str, list[tuple[int, torch.Tensor]]]) -> F
             ax.plot(idx, returns.numpy(), ".", ms=0.8, alpha=0.25, color=colors[i % 10], rasterized=True)
             ax.plot(idx, avg.moving_average(returns).numpy(), "-", lw=1.4, color=colors[i % 10],
                     label=f"seed {seed}")
-        ax.set_title(f"{LABELS[swimmer]} swimmer")
+        ax.set_title(f"{swimmer_label(swimmer)} swimmer")
         ax.set_xlabel("training episode")
         ax.axhline(0.0, color="0.6", lw=0.6)
     axes[0][0].set_ylabel("cumulative reward per episode")
@@ -109,7 +109,7 @@ def fig_evaluation_curves(curves: dict[str, list[tuple[int, list[tuple[int, floa
                 ax.plot(steps, [100 * v for v in values], "o-", ms=3, lw=1.1, color=colors[i % 10],
                         label=f"seed {seed}")
         ax.axhline(100 * final[swimmer]["success_mean"], color="k", ls="--", lw=0.9, label="ours, final mean")
-        ax.set_title(f"{LABELS[swimmer]} swimmer")
+        ax.set_title(f"{swimmer_label(swimmer)} swimmer")
         ax.set_xlabel("training episode")
         ax.set_ylim(0, 101)
     axes[0][0].set_ylabel("periodic evaluation success (%)")
@@ -141,8 +141,8 @@ def fig_success_rates(table: dict[str, dict], task: str = "published") -> Figure
     for x, n, b in zip(xs, names, bars, strict=True):
         ax.annotate(f"{100 * table[n]['success_mean']:.1f} %", (x, b.get_height()), textcoords="offset points",
                     xytext=(0, 4 + 0.0), ha="center", fontsize=8)
-    ax.set_xticks(xs, [f"{LABELS[n]}\n(published {published[n][0]:g} ± {published[n][1]:g})" if n in published
-                       else LABELS[n] for n in names], fontsize=8)
+    ax.set_xticks(xs, [f"{swimmer_label(n)}\n(published {published[n][0]:g} ± {published[n][1]:g})" if n in published
+                       else swimmer_label(n) for n in names], fontsize=8)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     ax.legend(loc="upper left")
@@ -163,7 +163,7 @@ def fig_trajectories(results: dict[str, tuple[EvaluationResult, str]], flow: Flo
     for ax, (name, (res, note)) in zip(axes.flat, results.items(), strict=False):
         k = min(30, res.trajectories.shape[1])
         plot_trajectories(flow, res.trajectories[:, :k].numpy(), res.success[:k].numpy(), res.target[:k].numpy(),
-                          0.0, task, ax=ax, title=f"{LABELS.get(name, name)}: {res.success_rate:.1%} success {note}")
+                          0.0, task, ax=ax, title=f"{swimmer_label(name)}: {res.success_rate:.1%} success {note}")
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     fig.tight_layout()
@@ -209,7 +209,7 @@ def fig_episode_ends(results: dict[str, list[EvaluationResult]], flow: FlowField
         ax.set_xlim(x0 - 1.0, x1 + 1.0)
         ax.set_ylim(y0 - 1.0, y1 + 1.0)
         ax.legend(loc="lower right", fontsize=7, markerscale=2)
-        ax.set_title(f"{LABELS.get(name, name)} ({len(group)} runs): exits {', '.join(shares)}; "
+        ax.set_title(f"{swimmer_label(name)} ({len(group)} runs): exits {', '.join(shares)}; "
                      f"timeouts {timeout.float().mean():.0%}", fontsize=8)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
@@ -227,7 +227,7 @@ def fig_heading_fields(policies: dict[str, tuple[TensorDictModuleBase, str]],
     target = target if target is not None else tuple(task.target_center)
     fig, axes = plt.subplots(1, len(policies), figsize=(6.0 * len(policies), 4.8), squeeze=False)
     for ax, (name, (policy, note)) in zip(axes[0], policies.items(), strict=True):
-        plot_heading_field(policy, name, title=f"{LABELS[name]} {note}, target {target}, t = {t:g}",
+        plot_heading_field(policy, name, title=f"{swimmer_label(name)} {note}, target {target}, t = {t:g}",
                            target=target, t=t, ax=ax, env_kwargs={"config": task})
     fig.tight_layout()
     return fig
@@ -381,7 +381,7 @@ def fig_wake_share(rows: list[dict]) -> Figure:
             mine.sort(key=lambda r: r["re"])
         ax.errorbar([r["re"] for r in mine], [r["success_mean_percent"] for r in mine],
                     yerr=[r["success_std_percent"] or 0 for r in mine], fmt="o", ls=ls, color=c, capsize=3, ms=4,
-                    label=f"{LABELS.get(swimmer, swimmer)}, {how}")
+                    label=f"{swimmer_label(swimmer)}, {how}")
     for swimmer, (m, s) in PUBLISHED.items():
         ax.errorbar([400 * 1.06], [m], yerr=[s], fmt="*", color=colors.get(swimmer, "k"), ms=9, capsize=3,
                     label="published (Re = 400)" if swimmer == "naive" else None)
@@ -404,8 +404,8 @@ def fig_noise_robustness(summary: list[dict], title: str = "", on: str = "flow")
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     colors = {"flow_blind": "#7570b3", "vorticity": "#e6ab02", "velocity": "#1b9e77", "track": "#d95f02",
               "track_vorticity": "#e7298a"}
-    for i, label in enumerate(dict.fromkeys(r["label"] for r in summary)):  # `summarize_sweep`'s groups
-        rows = sorted((r for r in summary if r["label"] == label), key=lambda r: r["sigma"])
+    for i, group in enumerate(dict.fromkeys(r["label"] for r in summary)):  # `summarize_sweep`'s groups
+        rows = sorted((r for r in summary if r["label"] == group), key=lambda r: r["sigma"])
         swimmer, trained = rows[0]["swimmer"], rows[0]["trained_sigma"]
         sig = np.array([r["sigma"] for r in rows])
         mean = np.array([r["success_mean_percent"] for r in rows])
@@ -420,7 +420,7 @@ def fig_noise_robustness(summary: list[dict], title: str = "", on: str = "flow")
         for seed_curve in np.array([r["per_seed_percent"] for r in rows]).T:
             ax.plot(sig, seed_curve, style[1:], lw=0.6, color=c, alpha=0.5)
         ax.fill_between(sig, mean - std, mean + std, color=c, alpha=0.18)
-        name = LABELS.get(swimmer, swimmer) + (f", trained at σ = {trained:g}" if trained else "")
+        name = swimmer_label(swimmer) + (f", trained at σ = {trained:g}" if trained else "")
         ax.plot(sig, mean, style, lw=1.8, ms=4, color=c, label=f"{name} ({rows[0]['runs']} seeds)")
     ax.set_xscale("symlog", linthresh=0.01 if on == "fixes" else 0.02)
     ax.set_xlabel("noise σ on the position fixes (D)" if on == "fixes" else "noise σ (× U∞ on u, v; × RMS ω on ω)")

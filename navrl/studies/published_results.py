@@ -7,8 +7,8 @@ orchestration.  No training run imports it.
 
 from __future__ import annotations
 
-__all__ = ["DOUBLE_GYRE_PUBLISHED", "DOUBLE_GYRE_TRANSFER", "LABELS", "LETTER", "PUBLISHED", "SWIMMERS", "letter_for",
-           "published_for"]
+__all__ = ["DOUBLE_GYRE_PUBLISHED", "DOUBLE_GYRE_TRANSFER", "LABELS", "LETTER", "PUBLISHED", "SWIMMERS",
+           "letter_for", "published_for", "swimmer_label"]
 
 #: the swimmers (sensor sets) the letter trains, in its order
 SWIMMERS = ("flow_blind", "vorticity", "velocity")
@@ -19,9 +19,15 @@ LETTER = {"naive": (1.2, "1.2 %"), "flow_blind": (40.0, "nearly 40 %"), "vortici
 PUBLISHED = {"naive": (1.3, 0.4), "flow_blind": (39.4, 5.8), "vorticity": (47.2, 8.7), "velocity": (99.9, 0.1)}
 #: how tables and figures name each policy
 LABELS = {"naive": "naive", "flow_blind": "flow-blind", "vorticity": "vorticity", "velocity": "velocity",
-          # beyond the letter: sets the study can train too (envs/navigation/sensors.py)
-          "track": "track", "track_vorticity": "track+vort.", "velocity_vorticity": "vel.+vort.",
-          "velocity_gradient": "vel. gradient", "pressure": "pressure", "vorticity_only_now": "vort. now"}
+          "track_vorticity": "track+vort."}
+
+
+def swimmer_label(name: str) -> str:
+    """How tables and figures name a swimmer: `LABELS`, else its sensor set's name with hyphens (any registered
+    set can be trained, e.g. ``track``)."""
+    return LABELS.get(name, name.replace("_", "-"))
+
+
 #: the published version's double-gyre results (percent, mean ± std over its trainings): the naive heading and a
 #: velocity swimmer trained on the gyre
 DOUBLE_GYRE_PUBLISHED = {"naive": (40.9, 1.1), "velocity": (87.4, 3.1)}

@@ -30,7 +30,7 @@ from navrl.experiment.monitor import ResumableTensorboardLogger
 from navrl.experiment.policies import naive_policy
 from navrl.experiment.schedule import plan_processes, train_in_processes
 
-from .published_results import LABELS, SWIMMERS, letter_for, published_for
+from .published_results import SWIMMERS, letter_for, published_for, swimmer_label
 
 __all__ = ["evaluate_naive", "evaluate_policy_file", "evaluate_runs", "evaluation_curves", "finite", "make_study_dirs",
            "is_finished", "mean_std", "parse_overrides", "print_table", "representative_runs", "runs_to_train",
@@ -250,7 +250,7 @@ def summarize(args: argparse.Namespace, origin: dict, configs: dict[str, list[VR
     where it came from (`origin`: `navrl.experiment.provenance.provenance` of the command, taken as it started;
     ``study.command`` is its ``argv``)."""
     out: Path = args.out
-    order = [n for n in ("naive", *SWIMMERS) if n in table]  # the letter's ordering; other sets are listed after
+    order = [n for n in ("naive", *SWIMMERS) if n in table]  # the ordering check is the letter's swimmers'
     means = [table[n]["success_mean"] for n in order]
     first = next(iter(configs.values()))
     name = task_name(task)
@@ -306,19 +306,28 @@ def write_tables(out: Path, runs: list[dict], table: dict[str, dict], task: str 
                         r["training_episodes"], r["transitions"], r["gradient_steps"],
                         *("" if r.get("exit_sides", {}).get(k) is None else f"{r['exit_sides'][k]:.5f}"
                           for k in sides)])
+    write_swimmers_table(out / "swimmers.csv", table, task)
+
+
+def write_swimmers_table(path: Path, table: dict[str, dict], task: str = "published",
+                         source: dict[str, str] | None = None) -> None:
+    """``swimmers.csv``: per swimmer of `table` the mean ± std over seeds beside the letter's and the published
+    values of the task (blank where the texts give none); with `source` (swimmer -> the study it comes from, for a
+    table of several studies) a last column ``study``."""
     letter, published, gaps = letter_for(task), published_for(task), versus_published(table, task)
-    with open(out / "swimmers.csv", "w", newline="") as fh:
+    with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["swimmer", "runs", "evaluation_episodes", "success_mean_percent", "success_std_percent",
                     "letter_percent", "letter_states", "published_mean_percent", "published_std_percent",
-                    "difference_in_published_std"])
+                    "difference_in_published_std", *(["study"] if source is not None else [])])
         for name, row in table.items():
             std = row["success_std"]
             lv, ls = letter.get(name, ("", ""))
             pm, ps = published.get(name, ("", ""))
             gap = f"{gaps[name]['difference_in_published_std']:.2f}" if name in gaps else ""
             w.writerow([name, row["runs"], row["episodes"], f"{100 * row['success_mean']:.2f}",
-                        "" if std is None else f"{100 * std:.2f}", lv, ls, pm, ps, gap])
+                        "" if std is None else f"{100 * std:.2f}", lv, ls, pm, ps, gap,
+                        *([source[name]] if source is not None else [])])
 
 
 def print_table(table: dict[str, dict], summary: dict) -> None:
@@ -333,7 +342,7 @@ def print_table(table: dict[str, dict], summary: dict) -> None:
         ours = f"{100 * row['success_mean']:.1f}{std} % ({row['runs']} run{'s' if row['runs'] > 1 else ''})"
         pub = f"{published[name][0]:g} ± {published[name][1]:g} %" if name in published else "-"
         gap = f"{gaps[name]['difference_in_published_std']:+8.1f}" if name in gaps else f"{'-':>8s}"
-        print(f"{LABELS[name]:12s} {ours:>30s} {letter.get(name, (0, '-'))[1]:>12s} {pub:>13s} {gap}")
+        print(f"{swimmer_label(name):12s} {ours:>30s} {letter.get(name, (0, '-'))[1]:>12s} {pub:>13s} {gap}")
     for check, ok in summary["checks"].items():
         print(f"{check}: {'yes' if ok else 'NO'}")
     w = summary["wall_seconds"]
