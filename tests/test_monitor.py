@@ -57,6 +57,69 @@ def test_scalars_and_figures_reach_event_files(tmp_path):
     assert "eval/trajectories" in acc.Tags()["images"]
 
 
+class _Scalars:
+    """A logger that keeps what it is given: {tag: [(step, value), ...]}."""
+
+    def __init__(self):
+        self.logged: dict[str, list[tuple[int, float]]] = {}
+
+    def log_scalar(self, tag, value, step):
+        self.logged.setdefault(tag, []).append((step, value))
+
+
+def test_logging_batch_by_batch_gives_every_reward_and_each_batch_end_the_trailing_means():
+    """`EpisodeRecord.log` logs every new episode's reward, and at each batch's last episode the trailing means of
+    the whole record (`moving_average`) there: for windows reaching back past many earlier batches, and for the
+    first episodes (fewer than a window)."""
+    gen = torch.Generator().manual_seed(0)
+    rec, logger, since, ends = EpisodeRecord(window=7), _Scalars(), 0, []
+    for size in (0, 1, 3, 2, 9, 1, 0, 4, 20, 1):
+        rec.add(torch.randn(size, generator=gen), torch.rand(size, generator=gen) < 0.4,
+                torch.randint(0, 3, (size,), generator=gen), torch.rand(size, generator=gen))
+        rec.log(logger, since=since)
+        since = rec.count
+        ends += [rec.count] if size else []
+    returns, success = rec._cat("returns"), rec._cat("success").float()
+    assert [s for s, _ in logger.logged["episode/reward"]] == list(range(1, rec.count + 1))
+    torch.testing.assert_close(torch.tensor([v for _, v in logger.logged["episode/reward"]]), returns)
+    at_ends = torch.tensor(ends) - 1
+    for tag, expected in (("episode/reward_avg201", rec.moving_average(returns)[at_ends]),
+                          ("train/success_rate_avg201", rec.moving_average(success)[at_ends])):
+        assert [s for s, _ in logger.logged[tag]] == ends, tag
+        torch.testing.assert_close(torch.tensor([v for _, v in logger.logged[tag]]), expected, atol=1e-6, rtol=0)
+    exits = torch.tensor([float((rec._cat("failure")[max(0, e - 7):e] == 1).float().mean()) for e in ends])
+    torch.testing.assert_close(torch.tensor([v for _, v in logger.logged["train/outcome_exit_avg201"]]), exits)
+
+
+def test_a_logged_figure_is_the_image_savefig_draws():
+    """`log_figure` draws with Agg at 90 dpi instead of a PNG round trip: the same pixels as ``savefig(dpi=90)``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from PIL import Image
+
+    def figure():
+        fig, ax = plt.subplots(figsize=(4, 3))
+        ax.plot([0, 1, 2], [0, 1, 0], "r-")
+        ax.set_title("a figure")
+        return fig
+
+    buf = io.BytesIO()
+    fig = figure()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    buf.seek(0)
+    saved = np.asarray(Image.open(buf).convert("RGB")).astype(float)
+    seen = {}
+    logger = types.SimpleNamespace(experiment=types.SimpleNamespace(
+        add_image=lambda tag, image, global_step, dataformats: seen.update(image=image, format=dataformats)))
+    ResumableTensorboardLogger.log_figure(logger, "t", figure(), step=0)
+    assert seen["format"] == "HWC" and seen["image"].shape == saved.shape == (270, 360, 3)
+    assert np.abs(seen["image"].astype(float) - saved).mean() < 0.5
+
+
 def test_resumed_run_drops_steps_logged_after_the_checkpoint(tmp_path):
     first = ResumableTensorboardLogger("run", log_dir=str(tmp_path))
     for step in range(1, 11):

@@ -79,10 +79,10 @@ class RunConfig:
                                                     "sac_velocity_seed0)"})
     resume: bool = field(default=False, metadata={"help": "continue the run in <out_dir>/<name> from its checkpoint"})
     device: str = field(default="cpu", metadata={"help": "learner device (cpu or cuda)"})
-    threads: int = field(default=2, metadata={"help": "torch threads of the learner (at most the machine's cores; "
-                                                     "2: a single run's learner takes both cores of two, its "
-                                                     "collector's process is mostly idle; studies that run one "
-                                                     "process per core pass 1)"})
+    threads: int = field(default=1, metadata={"help": "torch threads of the learner (at most the machine's cores). 1: "
+                                                     "on a 2-core machine a run went 22 %% faster with one than with "
+                                                     "two, its collector's process on the other core "
+                                                     "(benchmarks/bench_run_overhead.py --arms threads=1 threads=2)"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
     @property

@@ -7,7 +7,6 @@ All scalars share one step axis: the number of training episodes finished so far
 
 from __future__ import annotations
 
-import io
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 
@@ -44,16 +43,17 @@ class ResumableTensorboardLogger(TensorboardLogger):
         return SummaryWriter(log_dir=str(os.path.join(self.log_dir, self.exp_name)), purge_step=self._purge_step)
 
     def log_figure(self, tag: str, figure, step: int) -> None:
-        """A matplotlib figure as an image (PNG-encoded, so it looks as it would saved to disk)."""
+        """A matplotlib figure as an image, drawn at 90 dpi by Agg (as ``savefig(dpi=90)`` would draw it, without
+        the PNG encoding and decoding in between: TensorBoard encodes the image itself)."""
         import matplotlib.pyplot as plt
         import numpy as np
-        from PIL import Image
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
 
-        buf = io.BytesIO()
-        figure.savefig(buf, format="png", dpi=90)
+        figure.set_dpi(90)
+        canvas = FigureCanvasAgg(figure)
+        canvas.draw()
+        image = np.asarray(canvas.buffer_rgba())[..., :3].copy()
         plt.close(figure)
-        buf.seek(0)
-        image = np.asarray(Image.open(buf).convert("RGB"))
         self.experiment.add_image(tag, image, global_step=step, dataformats="HWC")
 
 
@@ -145,19 +145,25 @@ class EpisodeRecord:
         return ((c[idx] - c[lo]) / (idx - lo)).float()
 
     def log(self, logger: ResumableTensorboardLogger, since: int) -> None:
-        """Log episodes numbered `since` … count−1: reward per episode, its 201-episode average, success."""
-        returns, success = self._cat("returns"), self._cat("success").float()
-        avg_r, avg_s = self.moving_average(returns), self.moving_average(success)
-        for i in range(since, self.count):
-            logger.log_scalar("episode/reward", float(returns[i]), step=i + 1)
-            logger.log_scalar("episode/reward_avg201", float(avg_r[i]), step=i + 1)
-            logger.log_scalar("train/success_rate_avg201", float(avg_s[i]), step=i + 1)
-        if self.count > since:
-            failure = self._cat("failure")[-self.window :]
-            for code, name in FAILURE_NAMES.items():
-                if name != "none":
-                    logger.log_scalar(f"train/outcome_{name}_avg201", float((failure == code).float().mean()),
-                                      step=self.count)
+        """Log episodes numbered `since` … count−1: each one's reward; then, at the last of them, the trailing
+        `window`-episode averages of reward, success and each way of failing.
+
+        Called after every batch (a few episodes): the averages are logged once a batch, not once an episode (a
+        curve of the same values at every batch's end, a third of the events an episode costs), and only the last
+        `window` episodes are read, so a batch costs the same at episode 20,000 as at episode 20."""
+        if self.count <= since:
+            return
+        for i, r in enumerate(self._cat("returns")[since:].tolist(), start=since + 1):
+            logger.log_scalar("episode/reward", r, step=i)
+        tail = slice(-self.window, None)
+        logger.log_scalar("episode/reward_avg201", float(self._cat("returns")[tail].double().mean()), step=self.count)
+        logger.log_scalar("train/success_rate_avg201", float(self._cat("success")[tail].double().mean()),
+                          step=self.count)
+        failure = self._cat("failure")[tail]
+        for code, name in FAILURE_NAMES.items():
+            if name != "none":
+                logger.log_scalar(f"train/outcome_{name}_avg201", float((failure == code).float().mean()),
+                                  step=self.count)
 
     def recent_success_rate(self) -> float:
         s = self._cat("success")

@@ -181,28 +181,31 @@ class EpisodeWriter(Writer):
         n, t = done.shape
         starts = torch.ones(n, t, dtype=torch.bool)
         starts[:, 1:] = (ids[:, 1:] != ids[:, :-1]) | done[:, :-1]
-        starts = starts.flatten().nonzero().flatten().tolist()
-        ends = starts[1:] + [n * t]
         rows, done, terminated, ids = rows.flatten(0, 1), done.flatten(), terminated.flatten(), ids.flatten()
         next_obs = next_obs.flatten(0, 1)
-        complete: list[Episode] = []
+        first = starts.flatten().nonzero().flatten()
+        last = torch.cat([first[1:], torch.tensor([n * t])]) - 1
         width = self._storage.width
-        for start, end in zip(starts, ends, strict=True):
-            key = int(ids[start])
-            self._staging.setdefault(key, []).append(rows[start:end])
-            if bool(done[end - 1]):
-                ep_rows = torch.cat(self._staging.pop(key))
-                truncated = not bool(terminated[end - 1])
+        # each segment's stream, whether it ends its episode, how, and its episode's V(s_T): one read each, not
+        # one per segment (a batch holds a segment per env and one more per episode that ends in it)
+        segments = zip(first.tolist(), (last + 1).tolist(), ids[first].tolist(), done[last].tolist(),
+                       terminated[last].tolist(), rows[last, width + 1].tolist(), strict=True)
+        complete: list[Episode] = []
+        for start, end, key, ends, terminal, final_value in segments:
+            chunks = self._staging.setdefault(key, [])
+            chunks.append(rows[start:end])
+            if ends:
+                del self._staging[key]
+                ep_rows = torch.cat(chunks) if len(chunks) > 1 else chunks[0]
                 values = ep_rows[:, width]
-                final_value = float(ep_rows[-1, width + 1])
                 complete.append(Episode(
                     rows=ep_rows[:, :width],
                     final_observation=next_obs[end - 1],
-                    truncated=truncated,
+                    truncated=not terminal,
                     values=None if torch.isnan(values).any() else values,
                     final_value=None if math.isnan(final_value) else final_value,
                 ))
-            elif sum(c.shape[0] for c in self._staging[key]) > self._storage.max_episode_steps:
+            elif sum(c.shape[0] for c in chunks) > self._storage.max_episode_steps:
                 raise ValueError(f"an episode grew past max_episode_steps={self._storage.max_episode_steps}")
         return self._storage.add_episodes(complete)
 
