@@ -192,12 +192,11 @@ class _Iterable:
 
 
 def _commit(tree: Path) -> dict:
-    def git(*args: str) -> str | None:
-        done = subprocess.run(["git", "-C", str(tree), *args], capture_output=True, text=True)
-        return done.stdout.strip() if done.returncode == 0 else None
+    """The commit of `tree` and whether its tree was clean (`navrl.experiment.provenance`'s two git fields)."""
+    from navrl.experiment.provenance import provenance
 
-    status = git("status", "--porcelain")
-    return {"git_commit": git("rev-parse", "HEAD"), "git_clean": None if status is None else status == ""}
+    record = provenance([], root=tree)
+    return {"git_commit": record["git_commit"], "git_clean": record["git_clean"]}
 
 
 def main(argv: list[str] | None = None) -> int:
