@@ -3,11 +3,15 @@
 
     python benchmarks/bench_sac_step.py [--hidden 256 256] [--steps 100] [--threads 1]
     python benchmarks/bench_sac_step.py --compare --rounds 5 --record results/benchmarks/sac_step/compare.json
+    python benchmarks/bench_sac_step.py --stacked 5 --rounds 5 --record results/benchmarks/sac_step/stacked_5.json
 
 ``--compare`` times, interleaved round by round, the recipe's eager step against the update TorchRL's
 ``sota-implementations/sac`` compiles (loss, backward, Adam and the Polyak update in one ``torch.compile``d
 function, on a second learner of the same seed), after the compiled one's warm-up, and prints each round and the
-medians; ``--record`` writes them with the machine, the load average before and after, and the commit.
+medians; ``--stacked K`` times, interleaved the same way, K runs' eager steps one after another (K recipe
+learners, seeds 0..K-1) against one step of the same K runs stacked (``sac_learner.StackedSACGroup``, what
+``train_sac.py --seeds`` trains), per run step; ``--record`` writes them with the machine, the load average
+before and after, and the commit.
 
 The learner is the recipe's own (`SACLearner`, TorchRL's defaults unless `--hidden` says otherwise), its memory
 filled by a 16-step rollout of 64 velocity swimmers on the published task.  Prints milliseconds per call (mean
@@ -36,16 +40,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--compare", action="store_true", help="eager step against the compiled update, interleaved")
-    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds of --steps each (--compare)")
-    p.add_argument("--record", type=Path, default=None, help="write the --compare figures to this JSON file")
+    p.add_argument("--stacked", type=int, default=0, metavar="K",
+                   help="K runs' eager steps against one stacked step of K runs, interleaved")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds of --steps each (--compare, --stacked)")
+    p.add_argument("--record", type=Path, default=None, help="write the --compare or --stacked figures here (JSON)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     sys.path.insert(0, str(ROOT / "recipes" / "sac"))  # the recipe's modules, as the script itself imports them
-    from sac_factories import TRANSITION_KEYS, SACConfig
-    from train_sac import SACLearner
+    from sac_factories import SACConfig
+    from sac_learner import SACLearner
 
     from navrl.experiment.config import task_of
-    from navrl.experiment.factories import make_env
     from navrl.experiment.provenance import provenance
 
     cfg = SACConfig(task="published", init_random_frames=0, hidden=tuple(args.hidden))
@@ -53,12 +58,11 @@ def main(argv: list[str] | None = None) -> int:
     def filled_learner() -> SACLearner:
         torch.manual_seed(cfg.seed)
         learner = SACLearner(cfg, task_of(cfg))
-        with torch.no_grad():
-            data = make_env("velocity", 64, 0, task="published").rollout(16, learner.policy,
-                                                                          break_when_any_done=False)
-        learner.buffer.extend(data.reshape(-1).select(*TRANSITION_KEYS))
+        fill(learner)
         return learner
 
+    if args.stacked:
+        return stacked(cfg, args, provenance(argv, script=__file__))
     learner = filled_learner()
     if args.compare:
         return compare(learner, filled_learner(), args, provenance(argv, script=__file__))
@@ -79,10 +83,67 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def fill(learner) -> None:
+    """The learner's memory: a 16-step rollout of 64 velocity swimmers on the published task with its policy."""
+    from sac_factories import TRANSITION_KEYS
+
+    from navrl.experiment.factories import make_env
+
+    with torch.no_grad():
+        data = make_env("velocity", 64, 0, task="published").rollout(16, learner.policy, break_when_any_done=False)
+    learner.buffer.extend(data.reshape(-1).select(*TRANSITION_KEYS))
+
+
+def stacked(cfg, args, origin: dict) -> int:
+    """K single learners' eager steps, one after another, against the stacked step of K runs, interleaved."""
+    import dataclasses
+
+    from sac_learner import SACLearner, StackedSACGroup
+
+    from navrl.experiment.config import task_of
+
+    k = args.stacked
+    configs = [dataclasses.replace(cfg, seed=s, workers=0) for s in range(k)]
+    singles = [SACLearner(c, task_of(c)) for c in configs]
+    group = StackedSACGroup(configs, task_of(cfg))
+    for learner in [*singles, *group.members]:
+        fill(learner)
+    runs = list(range(k))
+    arms = {"singles": lambda: [s.step() for s in singles], "stacked": lambda: group.step(runs)}
+    load_before = os.getloadavg()
+    for fn in arms.values():
+        for _ in range(10):
+            fn()
+    rounds = {name: [] for name in arms}
+    print(f"load average {load_before}; {k} runs, hidden {tuple(args.hidden)}, {args.threads} thread(s); "
+          f"milliseconds per run step")
+    for r in range(args.rounds):
+        for name, fn in arms.items():
+            t = time.perf_counter()
+            for _ in range(args.steps):
+                fn()
+            rounds[name].append((time.perf_counter() - t) / args.steps / k * 1e3)
+        print(f"round {r}: {k} single steps {rounds['singles'][-1]:6.2f} ms   stacked {rounds['stacked'][-1]:6.2f} ms")
+    med = {name: statistics.median(v) for name, v in rounds.items()}
+    speedup = med["singles"] / med["stacked"]
+    print(f"median per run step: single {med['singles']:.2f} ms ({1e3 / med['singles']:.0f} steps/s), stacked "
+          f"{med['stacked']:.2f} ms ({1e3 / med['stacked']:.0f} steps/s): {speedup:.2f}x")
+    if args.record:
+        args.record.parent.mkdir(parents=True, exist_ok=True)
+        args.record.write_text(json.dumps({
+            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus",
+            "torch": torch.__version__, "threads": args.threads, "hidden": args.hidden, "runs": k,
+            "steps_per_round": args.steps, "load_average_before": load_before, "load_average_after": os.getloadavg(),
+            "milliseconds_per_run_step": rounds, "median_milliseconds_per_run_step": med, "speedup": speedup,
+            "date": time.strftime("%Y-%m-%d %H:%M %Z"), "provenance": origin}, indent=2) + "\n")
+        print(f"record: {args.record}")
+    return 0
+
+
 def compiled_update(learner):
     """The update of TorchRL's sota SAC recipe, compiled whole: loss, backward, Adam, Polyak (no finite check: it
     would break the graph; the recipe's eager step has one)."""
-    from train_sac import LOSS_KEYS
+    from sac_learner import LOSS_KEYS
 
     def update(sample):
         losses = learner.loss(sample)

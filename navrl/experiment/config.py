@@ -207,6 +207,26 @@ def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: 
     For V-RACER (`VRACERConfig`) `--letter-vracer` switches the algorithm's hyper-parameters to the letter's values
     (`LETTER_VRACER`); flags given explicitly still win.
     """
+    return _parse(defaults, argv, description, seeds=False)[0]
+
+
+def parse_seeds_args(defaults: RunConfig, argv: list[str] | None = None, description: str | None = None
+                     ) -> list[RunConfig]:
+    """`parse_args` plus ``--seeds S [S ...]``: one config per seed, to train as one stack in one process (each
+    collecting in-process, so ``workers`` is 0 and ``--workers`` is ignored); without it, the one config."""
+    cfg, seeds = _parse(defaults, argv, description, seeds=True)
+    if not seeds:
+        return [cfg]
+    if len(set(seeds)) != len(seeds):
+        raise SystemExit(f"error: --seeds lists a seed twice: {' '.join(map(str, seeds))}")
+    if cfg.name:
+        raise SystemExit("error: --name names one run; with --seeds each run takes its default name "
+                         f"({dataclasses.replace(cfg, name='', seed=seeds[0]).run_name}, ...): drop --name")
+    return [dataclasses.replace(cfg, seed=int(s), workers=0) for s in seeds]
+
+
+def _parse(defaults: RunConfig, argv: list[str] | None, description: str | None, seeds: bool
+           ) -> tuple[RunConfig, list[int] | None]:
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     vracer = isinstance(defaults, VRACERConfig)
     if vracer:
@@ -219,6 +239,10 @@ def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: 
                                 "2^14 sqrt(dim S + dim A), C = 0.71 constant, lr 1e-4, F 1, beta from 1e-4 with "
                                 "the (1 - beta)/beta penalty, D_KL(pi || mu), centred rewards (see "
                                 "navrl.experiment.config.smarties_2020)")
+    if seeds:
+        p.add_argument("--seeds", type=int, nargs="+", default=None, metavar="SEED",
+                       help="train these seeds together, stacked in this process (one gradient step for all; each "
+                            "run collects in-process, --workers is ignored); default: the one --seed")
     for f in dataclasses.fields(defaults):
         flag = "--" + f.name.replace("_", "-")
         value = getattr(defaults, f.name)
@@ -236,5 +260,5 @@ def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: 
         p.set_defaults(**{k: (list(v) if isinstance(v, tuple) else v) for k, v in preset.items()})
         args = p.parse_args(argv)
     values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(args).items()
-              if k not in ("letter_vracer", "smarties_2020")}
-    return dataclasses.replace(defaults, **values)
+              if k not in ("letter_vracer", "smarties_2020", "seeds")}
+    return dataclasses.replace(defaults, **values), getattr(args, "seeds", None)

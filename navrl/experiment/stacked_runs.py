@@ -41,7 +41,7 @@ from navrl.vracer.networks import actor_critic_modules
 from navrl.vracer.replay import ReFERReplayBuffer, without_episodes_in_flight
 from navrl.vracer.stacked_learner import StackedVRACER
 
-__all__ = ["PER_RUN_FIELDS", "RunRNG", "StackedRunLearner", "StackedVRACERGroup", "check_stackable",
+__all__ = ["PER_RUN_FIELDS", "RunRNG", "StackedGroup", "StackedRunLearner", "StackedVRACERGroup", "check_stackable",
            "configs_for_seeds", "train_many"]
 
 #: config fields that may differ between stacked runs; every other field (network, every learner
@@ -154,55 +154,62 @@ class StackedRunLearner:
         self.frames, self.steps_done = int(state["frames"]), int(state["steps_done"])
 
 
-class StackedVRACERGroup:
-    """K V-RACER runs as one `LearnerGroup`: one stacked network, loss, Adam and memory arena (`StackedVRACER`),
-    each run's memory, acting views and RNG stream its own; one gradient step advances every run that owes one,
-    and a run that reached its budget freezes while the others go on.
+class StackedGroup:
+    """What every stack of runs shares as a `LearnerGroup`, whatever its algorithm: each run's RNG stream for its
+    collection (`RunRNG`), the set of live runs (a run that reached its budget freezes), the count of per-run
+    gradient steps taken, and the process's RNG state given back on `close`.  Subclasses build ``members`` and
+    learn in ``update`` (`StackedVRACERGroup` here, SAC's in ``recipes/sac/sac_learner.py``).
 
-    Built as `train_many` builds it: each run's network initialised from its seed exactly as a single run's
-    (`make_network`), each run's RNG stream continuing from there (what a single run draws after building its
-    network), the process's RNG state given back on `close`."""
+    Built as a single run's learner is built: each run's learner from its seed, its RNG stream continuing from
+    there (what a single run draws after building its learner); `start_streams` then gives the process back the
+    state it had before."""
 
-    def __init__(self, configs: list[VRACERConfig], task):
-        check_stackable(configs)
-        cfg0 = configs[0]
+    members: list
+
+    def __init__(self) -> None:
         self._outer_rng = torch.get_rng_state()
-        nets, self.streams = [], []
-        for cfg in configs:
-            nets.append(make_network(cfg).module)
-            self.streams.append(RunRNG(torch.get_rng_state()))
-        torch.set_rng_state(self._outer_rng)
-        # the one loss over the stacked parameters, each run's memory (in the arena) and acting views
-        self.loss = VRACERLoss(nets, kl_direction=cfg0.kl_direction, penalty=cfg0.penalty, compile=cfg0.compile)
-        self.stack = stack = self.loss.stack
-        self.arena = arena = MemoryArena(len(configs), compile=cfg0.compile)
-        self.members: list[StackedRunLearner] = []
-        for k, cfg in enumerate(configs):
-            policy, value, _ = actor_critic_modules(stack.run_view(k))
-            buffer = make_buffer(cfg, task, value, stack.normalizer(k), compile=False,
-                                 storage_cls=partial(ArenaEpisodeStorage, arena=arena, run=k))
-            self.members.append(StackedRunLearner(self, k, cfg, task, buffer, policy))
-        self.learner = StackedVRACER(self.loss, [m.buffer for m in self.members], arena, batch_size=cfg0.batch_size,
-                                     lr=cfg0.lr, lr_anneal=cfg0.anneal, names=[c.run_name for c in configs])
-        self.live = set(range(len(configs)))
+        self.streams: list[RunRNG] = []
+        self.live: set[int] = set()
         self.model_steps = 0
 
+    def add_stream(self) -> None:
+        """Run ``len(self.streams)``'s collection continues the global RNG stream from here (call it right after
+        building that run's learner)."""
+        self.streams.append(RunRNG(torch.get_rng_state()))
+
+    def start_streams(self) -> None:
+        """Every run's stream taken: the process's RNG state goes back to what it was, and every run is live."""
+        torch.set_rng_state(self._outer_rng)
+        self.live = set(range(len(self.streams)))
+
     def update(self, batches: dict[int, TensorDictBase]) -> None:
-        """Store each live run's batch, then the owed gradient steps, stacked: step i advances every live run
-        owing more than i."""
+        """Store each live run's batch (``member.observe`` sets the run's ``owed`` gradient steps), then the owed
+        steps, stacked: step i advances every live run owing more than i (`step`); each stepping run remembers its
+        slice of the step's outputs (``member.last``)."""
         live = [self.members[k] for k in sorted(self.live)]
         for m in live:
             if m.index in batches:
                 m.observe(batches[m.index])
+        stepped = False
         for i in range(max((m.owed for m in live), default=0)):
             stepping = [m for m in live if m.owed > i]
-            out = self.learner.step([m.index for m in stepping])
+            out = self.step([m.index for m in stepping])
             self.model_steps += len(stepping)
+            stepped = True
             for j, m in enumerate(stepping):
                 m.steps_done += 1
                 m.last = (out, j)
         for m in live:
             m.owed = 0
+        if stepped:
+            self.after_steps()
+
+    def step(self, runs: list[int]) -> TensorDictBase:
+        """One stacked gradient step of the runs `runs` (sorted, distinct); their outputs, leading dim per run."""
+        raise NotImplementedError
+
+    def after_steps(self) -> None:
+        """After a batch's gradient steps (e.g. to copy stacked weights to the runs' own modules)."""
 
     def freeze(self, index: int) -> None:
         self.live.discard(index)
@@ -226,11 +233,47 @@ class StackedVRACERGroup:
         return {"steps_per_s": f"{self.model_steps / elapsed:.0f}"}
 
     def summary_extras(self, phases: dict[str, float]) -> dict:
-        return {"stacked_runs": self.stack.runs, "stacked_phase_seconds": dict(phases)}
+        return {"stacked_runs": len(self.members), "stacked_phase_seconds": dict(phases)}
 
     def close(self) -> None:
         """Give the process its RNG state back."""
         torch.set_rng_state(self._outer_rng)
+
+
+class StackedVRACERGroup(StackedGroup):
+    """K V-RACER runs as one `LearnerGroup`: one stacked network, loss, Adam and memory arena (`StackedVRACER`),
+    each run's memory, acting views and RNG stream its own; one gradient step advances every run that owes one,
+    and a run that reached its budget freezes while the others go on.
+
+    Built as `train_many` builds it: each run's network initialised from its seed exactly as a single run's
+    (`make_network`), each run's RNG stream continuing from there (what a single run draws after building its
+    network), the process's RNG state given back on `close`."""
+
+    def __init__(self, configs: list[VRACERConfig], task):
+        check_stackable(configs)
+        super().__init__()
+        cfg0 = configs[0]
+        nets = []
+        for cfg in configs:
+            nets.append(make_network(cfg).module)
+            self.add_stream()
+        self.start_streams()
+        # the one loss over the stacked parameters, each run's memory (in the arena) and acting views
+        self.loss = VRACERLoss(nets, kl_direction=cfg0.kl_direction, penalty=cfg0.penalty, compile=cfg0.compile)
+        self.stack = stack = self.loss.stack
+        self.arena = arena = MemoryArena(len(configs), compile=cfg0.compile)
+        self.members: list[StackedRunLearner] = []
+        for k, cfg in enumerate(configs):
+            policy, value, _ = actor_critic_modules(stack.run_view(k))
+            buffer = make_buffer(cfg, task, value, stack.normalizer(k), compile=False,
+                                 storage_cls=partial(ArenaEpisodeStorage, arena=arena, run=k))
+            self.members.append(StackedRunLearner(self, k, cfg, task, buffer, policy))
+        self.learner = StackedVRACER(self.loss, [m.buffer for m in self.members], arena, batch_size=cfg0.batch_size,
+                                     lr=cfg0.lr, lr_anneal=cfg0.anneal, names=[c.run_name for c in configs])
+
+    def step(self, runs: list[int]) -> TensorDictBase:
+        """One stacked gradient step of the runs `runs`; the loss's per-run outputs ``[len(runs)]``."""
+        return self.learner.step(runs)
 
 
 def train_many(configs: list[VRACERConfig], progress: bool | None = None, position: int = 0) -> list[dict]:

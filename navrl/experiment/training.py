@@ -47,7 +47,7 @@ from envs.navigation import NavigationConfig
 from navrl.backends.local_collectors import CollectorWorkerError
 from navrl.vracer.learner import NonFiniteError
 
-from .config import RunConfig, parse_args, task_of
+from .config import RunConfig, parse_args, parse_seeds_args, task_of
 from .factories import check_backend, make_collector
 from .learner import Learner, LearnerGroup, SingleLearner
 from .monitor import compile_notice
@@ -355,13 +355,18 @@ def resume_command(argv: list[str] | None = None, script: str | None = None) -> 
 
 
 def main(defaults: RunConfig, make_learner: LearnerFactory, description: str | None = None,
-         argv: list[str] | None = None) -> int:
+         argv: list[str] | None = None, stacked: GroupFactory | None = None) -> int:
     """A training recipe's command line: ``--flags`` over ``defaults``, `train`, and an expected fault as one
     ``error:`` line (exit code 1) instead of a traceback; Ctrl-C as the checkpoint saved or kept and the command
-    that continues (exit code 130, `EXIT_INTERRUPTED`)."""
-    cfg = parse_args(defaults, argv, description=description)
+    that continues (exit code 130, `EXIT_INTERRUPTED`).  With `stacked` (a `LearnerGroup` factory) the recipe
+    also takes ``--seeds S [S ...]``: those seeds' runs train as one stack in this process (`train_runs`)."""
+    configs = ([parse_args(defaults, argv, description=description)] if stacked is None
+               else parse_seeds_args(defaults, argv, description=description))
     try:
-        train(cfg, make_learner)
+        if len(configs) == 1:
+            train(configs[0], make_learner)
+        else:
+            train_runs(configs, stacked)
     except TrainingInterrupted as err:
         print(f"\n{err}\ncontinue with: {resume_command(argv)}", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -1,5 +1,5 @@
 """What `train_sac.py` is built from: its config (TorchRL's SAC defaults) and the actor, critics, loss, memory and
-optimiser.  Only `train_sac.py` imports this module.
+optimiser.  Imported by `train_sac.py` and `sac_learner.py` only.
 
 Hyper-parameters: TorchRL's ``sota-implementations/sac`` continuous-control (MuJoCo) defaults — lr 3·10⁻⁴ (one
 Adam for actor, critics and α), B = 256, γ = 0.99, Polyak 0.995, α₀ = 1 with the target entropy "auto"
@@ -77,12 +77,15 @@ def make_replay_buffer(cfg: SACConfig) -> ReplayBuffer:
     return ReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size, device="cpu"), batch_size=cfg.batch_size)
 
 
-def make_optimizer(cfg: SACConfig, loss: SACLoss) -> torch.optim.Adam:
-    """One Adam over three groups: actor, critics, log α (TorchRL's recipe uses one Adam per group, the same
-    update)."""
+def optimizer_groups(loss: SACLoss) -> list[list[torch.Tensor]]:
+    """The trainable tensors of `loss` in the optimiser's order: actor, critics, log α."""
     def params(tdp):
         return [p for p in tdp.flatten_keys().values() if isinstance(p, torch.nn.Parameter) and p.requires_grad]
 
-    return torch.optim.Adam([{"params": params(loss.actor_network_params)},
-                             {"params": params(loss.qvalue_network_params)},
-                             {"params": [loss.log_alpha]}], lr=cfg.lr)
+    return [params(loss.actor_network_params), params(loss.qvalue_network_params), [loss.log_alpha]]
+
+
+def make_optimizer(cfg: SACConfig, loss: SACLoss) -> torch.optim.Adam:
+    """One Adam over three groups: actor, critics, log α (TorchRL's recipe uses one Adam per group, the same
+    update)."""
+    return torch.optim.Adam([{"params": group} for group in optimizer_groups(loss)], lr=cfg.lr)
