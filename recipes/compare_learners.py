@@ -4,6 +4,7 @@
     python recipes/compare_learners.py run --minutes 30 --swimmers vorticity --seeds 0 1 2   # more, later
     python recipes/compare_learners.py table                              # results/learners/: CSV, JSON, figures
     python recipes/compare_learners.py run --minutes 1 --seeds 0 -- --final-eval-episodes 64   # a rehearsal
+    python recipes/compare_learners.py full                                # SAC at 20,000 episodes, blind swimmers
 
 `run` trains every (learner, swimmer, seed) on the published task with the learner's own recipe
 (`recipes/train_velocity.py`, `recipes/sac/train_sac.py`, `recipes/ppo/train_ppo.py`), each collecting in its own
@@ -22,6 +23,7 @@ import argparse
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -51,6 +53,49 @@ def command(learner: str, swimmer: str, seed: int, minutes: float, runs: Path, t
            "--episodes", "20000", "--max-minutes", f"{minutes:g}", "--workers", "0", "--threads", "1",
            "--out-dir", str(runs), "--name", name, "--no-progress"]
     return cmd + list(extra) + (["--resume"] if (runs / name / "checkpoint.pt").exists() else [])
+
+
+#: the swimmers SAC trains at the letter's budget (the table's two middle rows), and where V-RACER's rows are
+FULL_SWIMMERS = ("flow_blind", "vorticity")
+FULL_EPISODES = 20_000
+VRACER_STUDY = ROOT / "results" / "study_published"
+
+
+def full_command(swimmer: str, seeds: list[int], runs: Path, task: str, extra: list[str] = ()) -> list[str]:
+    """One swimmer's SAC seeds as one stack in one process on one core; resumes whatever it finds (a run without
+    a checkpoint starts fresh)."""
+    return [sys.executable, str(RECIPES["sac"]), "--task", task, "--sensors", swimmer, "--seeds", *map(str, seeds),
+            "--episodes", str(FULL_EPISODES), "--threads", "1", "--out-dir", str(runs), "--resume", *extra]
+
+
+def train_full(args: argparse.Namespace) -> int:
+    jobs = [s for s in args.swimmers if not all((args.runs / run_name("sac", s, k) / "summary.json").exists()
+                                                and _episodes(args.runs / run_name("sac", s, k)) >= FULL_EPISODES
+                                                for k in args.seeds)]
+    args.runs.mkdir(parents=True, exist_ok=True)
+    print(f"SAC at {FULL_EPISODES:,} episodes, seeds {' '.join(map(str, args.seeds))}: "
+          f"{len(args.swimmers) - len(jobs)} of {len(args.swimmers)} swimmers finished; training "
+          f"{', '.join(jobs) or 'nothing'} ({args.processes} stack(s) at once, one core each; logs in {args.runs}/)",
+          flush=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+    def one(swimmer: str) -> int:
+        log = args.runs / f"sac_{swimmer}.log"
+        t0 = time.time()
+        with open(log, "a") as fh:
+            rc = subprocess.run(full_command(swimmer, args.seeds, args.runs, args.task,
+                                             [x for x in args.recipe_args if x != "--"]),
+                                env=env, stdout=fh, stderr=subprocess.STDOUT).returncode
+        print(f"sac {swimmer} x{len(args.seeds)}: {'done' if rc == 0 else f'failed (exit {rc}, see {log})'} in "
+              f"{(time.time() - t0) / 3600:.1f} h", flush=True)
+        return rc
+
+    with ThreadPoolExecutor(max(1, args.processes)) as pool:
+        return int(any(list(pool.map(one, jobs))))
+
+
+def _episodes(run: Path) -> int:
+    return int(json.loads((run / "summary.json").read_text())["episodes"])
 
 
 def train_all(args: argparse.Namespace) -> int:
@@ -84,9 +129,28 @@ def train_all(args: argparse.Namespace) -> int:
 
 def table(args: argparse.Namespace, origin: dict) -> int:
     names = sorted(p.parent.name for p in args.runs.glob("*/summary.json"))
-    if not names:
-        print(f"error: no finished runs under {args.runs}", file=sys.stderr)
+    if names:
+        summary = equal_time_table(args, names, origin)
+    elif (args.out / "summary.json").exists() and any(args.full_runs.glob("sac_*/summary.json")):
+        print(f"no equal-time runs under {args.runs}: {args.out}/ kept as committed; the full-budget table only")
+        summary = json.loads((args.out / "summary.json").read_text())["groups"]
+    else:
+        print(f"error: no finished runs under {args.runs} or {args.full_runs}", file=sys.stderr)
         return 2
+    full = full_table(args.full_runs, args.out / "full_budget", origin)
+    if full:
+        print("\n| swimmer | ten minutes: SAC, V-RACER | 20,000 episodes: SAC, V-RACER | published |")
+        print("|---|---|---|---|")
+        short = {(g["learner"], g["swimmer"]): g for g in summary}
+        for swimmer, g in full.items():
+            ten = [short.get((lr, swimmer)) for lr in ("sac", "vracer")]
+            ten_text = ", ".join(f"{t['success_mean']:.1f} %" if t else "n/a" for t in ten)
+            print(f"| {swimmer} | {ten_text} | {_pm(g['sac'])}, {_pm(g['vracer'])} | {_pm(g['published'])} |")
+    return 0
+
+
+def equal_time_table(args: argparse.Namespace, names: list[str], origin: dict) -> list[dict]:
+    """`results/learners/` from the equal-wall-clock runs; returns its per-(learner, swimmer) groups."""
     args.out.mkdir(parents=True, exist_ok=True)
     export_run_outputs(args.runs, names, args.out)
     rows, curves = [], []
@@ -136,7 +200,108 @@ def table(args: argparse.Namespace, origin: dict) -> int:
     fig_curves(curves, args.out / "success_vs_wall_and_episodes.png")
     print(f"wrote {args.out}/ (runs.csv, learning_curves.csv, summary.json, success_vs_wall_and_episodes.png, "
           "policies/, run_summaries/)")
-    return 0
+    return summary
+
+
+def _pm(ms: dict | None) -> str:
+    if not ms:
+        return "n/a"
+    return f"{ms['mean']:.1f}" + (f" ± {ms['std']:.1f}" if ms.get("std") is not None else "") + f" % ({ms['n']})"
+
+
+def full_table(runs: Path, out: Path, origin: dict) -> dict:
+    """SAC at the full budget against V-RACER's study rows (module docstring); {} when no such run finished."""
+    from navrl.studies.published_results import PUBLISHED
+
+    names = [run_name("sac", s, k) for s in FULL_SWIMMERS for k in range(100)
+             if (runs / run_name("sac", s, k) / "summary.json").exists()]
+    if not names:
+        return {}
+    out.mkdir(parents=True, exist_ok=True)
+    export_run_outputs(runs, names, out)
+    rows = []
+    for name in names:
+        s = json.loads((runs / name / "summary.json").read_text())
+        ev = s["evaluation"]
+        rows.append({"run": name, "swimmer": s["sensors"], "seed": s["seed"], "success_rate": ev["success_rate"],
+                     **{k: ev["outcomes"][k] for k in ("exit", "collision", "timeout")},
+                     "trip_time_mean": ev["trip_time_success"]["mean"] if ev.get("trip_time_success") else None,
+                     "training_episodes": s["episodes"], "transitions": s["frames"],
+                     "mean_episode_length": s["frames"] / max(1, s["episodes"]), "gradient_steps": s["gradient_steps"],
+                     "wall_hours": s.get("wall_seconds", s["wall_seconds_this_session"]) / 3600,
+                     "reached_budget": s["episodes"] >= FULL_EPISODES})
+    with open(out / "runs.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    study = _study_rows()
+    groups = {}
+    for swimmer in FULL_SWIMMERS:
+        mine = [r for r in rows if r["swimmer"] == swimmer]
+        if not mine:
+            continue
+        theirs = [r for r in study if r["swimmer"] == swimmer]
+        sac, vracer = (_ms([100 * float(r["success_rate"]) for r in rs]) for rs in (mine, theirs))
+        pub_mean, pub_std = PUBLISHED[swimmer]
+        gap = pub_mean - vracer["mean"] if vracer else None
+        groups[swimmer] = {
+            "sac": sac, "vracer": vracer, "published": {"mean": pub_mean, "std": pub_std, "n": 5},
+            "sac_minus_vracer_in_published_std": (sac["mean"] - vracer["mean"]) / pub_std if vracer else None,
+            "sac_minus_published_in_published_std": (sac["mean"] - pub_mean) / pub_std,
+            "gap_closed_fraction": (sac["mean"] - vracer["mean"]) / gap if gap else None,
+            "sac_ends": {k: sum(r[k] for r in mine) / len(mine) for k in ("exit", "collision", "timeout")},
+            "sac_mean_episode_length": sum(r["mean_episode_length"] for r in mine) / len(mine),
+            "sac_runs_at_budget": sum(r["reached_budget"] for r in mine)}
+    (out / "summary.json").write_text(json.dumps({"episodes_budget": FULL_EPISODES, "groups": groups, "runs": rows,
+                                                  "vracer_rows": str(VRACER_STUDY.relative_to(ROOT)),
+                                                  "provenance": origin}, indent=2) + "\n")
+    fig_full(out / "periodic_evaluations.csv", out / "success_vs_episodes.png")
+    print(f"wrote {out}/ (runs.csv, summary.json, success_vs_episodes.png, policies/, run_summaries/)")
+    return groups
+
+
+def _ms(values: list[float]) -> dict | None:
+    if not values:
+        return None
+    m, sd = mean_std(values)
+    return {"mean": m, "std": sd, "n": len(values)}
+
+
+def _study_rows() -> list[dict]:
+    path = VRACER_STUDY / "runs.csv"
+    return list(csv.DictReader(open(path))) if path.exists() else []
+
+
+def fig_full(sac_curves: Path, path: Path) -> None:
+    """Periodic deterministic success (500 episodes) against training episodes: SAC's runs at the full budget
+    beside V-RACER's study runs, one panel per swimmer, one line per seed."""
+    from envs.navigation.render import pyplot
+    from navrl.studies.published_results import PUBLISHED, swimmer_label
+
+    curves = {"SAC": list(csv.DictReader(open(sac_curves))) if sac_curves.exists() else [],
+              "V-RACER (study)": list(csv.DictReader(open(VRACER_STUDY / "periodic_evaluations.csv")))
+              if (VRACER_STUDY / "periodic_evaluations.csv").exists() else []}
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(FULL_SWIMMERS), figsize=(11, 4), sharey=True)
+    colours = {"SAC": plt.get_cmap("tab10").colors[1], "V-RACER (study)": plt.get_cmap("tab10").colors[0]}
+    for ax, swimmer in zip(axes, FULL_SWIMMERS, strict=True):
+        for learner, rows in curves.items():
+            prefix = "sac_" if learner == "SAC" else ""
+            runs = dict.fromkeys(r["run"] for r in rows if re.fullmatch(rf"{prefix}{swimmer}_seed\d+", r["run"]))
+            for i, run in enumerate(runs):
+                pts = [(int(r["training_episode"]), 100 * float(r["eval_success_rate"])) for r in rows
+                       if r["run"] == run]
+                ax.plot(*zip(*pts, strict=True), color=colours[learner], lw=1.1, alpha=0.75,
+                        label=learner if i == 0 else None)
+        mean, std = PUBLISHED[swimmer]
+        ax.axhspan(mean - std, mean + std, color="grey", alpha=0.2, label="published, ± 1 std")
+        ax.set(title=swimmer_label(swimmer), xlabel="training episodes")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("deterministic success (%), 500 episodes")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def fig_curves(curves: list[dict], path: Path) -> None:
@@ -181,8 +346,17 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--processes", type=int, default=2, help="runs at once (one core each)")
     run.add_argument("--runs", type=Path, default=ROOT / "runs" / "learners", help="run directories (git-ignored)")
     run.add_argument("recipe_args", nargs=argparse.REMAINDER, help="after --: more arguments for every recipe")
+    full = sub.add_parser("full", help="SAC at 20,000 episodes on the blind swimmers, a stack of seeds per swimmer")
+    full.add_argument("--swimmers", nargs="+", choices=FULL_SWIMMERS, default=list(FULL_SWIMMERS))
+    full.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    full.add_argument("--task", default="published")
+    full.add_argument("--processes", type=int, default=2, help="stacks at once (one core each)")
+    full.add_argument("--runs", type=Path, default=ROOT / "runs" / "learners_full", help="run directories")
+    full.add_argument("recipe_args", nargs=argparse.REMAINDER, help="after --: more arguments for train_sac.py")
     tab = sub.add_parser("table", help="tabulate and plot the finished runs")
     tab.add_argument("--runs", type=Path, default=ROOT / "runs" / "learners")
+    tab.add_argument("--full-runs", type=Path, default=ROOT / "runs" / "learners_full",
+                     help="the runs of `full` (their table goes to OUT/full_budget/ when any finished)")
     tab.add_argument("--out", type=Path, default=ROOT / "results" / "learners")
     args = p.parse_args(argv)
     origin = provenance(argv, script=__file__)  # before any output is written
@@ -190,6 +364,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.minutes <= 0 or args.processes < 1:
             p.error("--minutes must be positive and --processes at least 1")
         return train_all(args)
+    if args.command == "full":
+        return train_full(args)
     return table(args, origin)
 
 
