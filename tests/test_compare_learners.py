@@ -11,6 +11,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "recipes/compare_learners.py"
 
@@ -41,6 +43,7 @@ def test_rehearsal_trains_every_learner_to_its_wall_clock_and_tabulates(tmp_path
     assert "| vracer | velocity | 1 |" in res.stdout
 
 
+@pytest.mark.slow  # ~70 s; the stack's training itself is in the default suite (tests/test_sac_stacked.py)
 def test_full_trains_a_sac_stack_per_swimmer_and_tabulates_it_beside_the_study(tmp_path):
     runs, out = tmp_path / "full", tmp_path / "learners"
     tiny = ["--episodes", "24", "--envs-per-worker", "8", "--frames-per-batch", "128", "--init-random-frames", "256",
