@@ -139,13 +139,14 @@ def table(args: argparse.Namespace, origin: dict) -> int:
         return 2
     full = full_table(args.full_runs, args.out / "full_budget", origin)
     if full:
-        print("\n| swimmer | ten minutes: SAC, V-RACER | 20,000 episodes: SAC, V-RACER | published |")
+        print("\n| swimmer | ten minutes: SAC, V-RACER | 20,000 episodes: SAC (runs there), V-RACER | published |")
         print("|---|---|---|---|")
         short = {(g["learner"], g["swimmer"]): g for g in summary}
         for swimmer, g in full.items():
             ten = [short.get((lr, swimmer)) for lr in ("sac", "vracer")]
             ten_text = ", ".join(f"{t['success_mean']:.1f} %" if t else "n/a" for t in ten)
-            print(f"| {swimmer} | {ten_text} | {_pm(g['sac'])}, {_pm(g['vracer'])} | {_pm(g['published'])} |")
+            budget = f"; {g['sac_runs_at_budget']} of {g['sac']['n']} at {FULL_EPISODES:,}"
+            print(f"| {swimmer} | {ten_text} | {_pm(g['sac'])}{budget}, {_pm(g['vracer'])} | {_pm(g['published'])} |")
     return 0
 
 

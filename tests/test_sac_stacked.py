@@ -59,13 +59,15 @@ def test_a_stacked_step_is_k_single_steps_on_the_same_minibatches_and_noise():
     group = group_of([0, 1, 2])
     singles = [SACLearner(SACConfig(seed=s, **SMALL), task_preset("published")) for s in (0, 1, 2)]  # built alike
     torch.testing.assert_close(singles[2].net.mlp[0].weight, group.members[2].net.mlp[0].weight, rtol=0, atol=0)
-    batches = [[m.buffer.sample() for _ in range(4)] for m in group.members]
+    batches = [[m.buffer.sample() for _ in range(6)] for m in group.members]
     for m, s, b in zip(group.members, singles, batches, strict=True):
         replay(m, b)
         replay(s, b)
-    steps = [[0, 1, 2], [0, 2], [0, 1, 2], [1]]  # runs that owe a step at each step (a frozen or late run skips)
+    steps = [[0, 1, 2], [0, 2], [0, 1, 2], [1], [0, 1, 2], [0, 1, 2]]  # who owes a step (a frozen or late run skips)
+    initial = [group._own[k].detach().clone() for k in range(3)]
     for i, runs in enumerate(steps):
         torch.manual_seed(100 + i)
+        group._learning.state = torch.get_rng_state()  # the stack draws from its learning stream: this one
         out = group.step(runs)
         for j, k in enumerate(runs):
             torch.manual_seed(100 + i)  # randomness="same": each run gets the noise a single run draws
@@ -75,16 +77,20 @@ def test_a_stacked_step_is_k_single_steps_on_the_same_minibatches_and_noise():
     group.after_steps()
     for k, s in enumerate(singles):
         mine, theirs = group._own[k], TensorDict.from_module(s.loss, as_module=False)
-        moved = 0
+        compared = 0
         for key, value in theirs.items(include_nested=True, leaves_only=True):
-            torch.testing.assert_close(mine.get(key), value, rtol=1e-4, atol=1e-6, msg=lambda m, key=key: f"{key}: {m}")
-            moved += 1
-        assert moved > 20
+            start = initial[k].get(key)
+            # what the steps changed, stacked and single (every trained leaf and every target moved)
+            torch.testing.assert_close(mine.get(key) - start, value - start, rtol=1e-3, atol=1e-7,
+                                       msg=lambda m, key=key: f"{key}: {m}")
+            top = key if isinstance(key, str) else key[0]
+            if top in ("actor_network_params", "qvalue_network_params", "target_qvalue_network_params",
+                       "log_alpha") and "normalizer" not in key:
+                assert (value - start).abs().max() > 1e-6, f"{key} did not move"
+                compared += 1
+        assert compared == 19  # 6 actor tensors, 6 critic, 6 target, log alpha
         # its actor (what its collector acts with) is the stacked slice
         torch.testing.assert_close(group.members[k].net.mlp[0].weight, s.net.mlp[0].weight, rtol=1e-4, atol=1e-6)
-    # the steps moved the weights at all (the comparison is not of untouched copies)
-    fresh = group_of([0])
-    assert not torch.allclose(fresh.members[0].net.mlp[0].weight, group.members[0].net.mlp[0].weight)
 
 
 def test_runs_draw_their_own_noise():
@@ -105,20 +111,42 @@ def test_a_stacked_runs_checkpoint_is_a_single_runs():
     member = group.members[1]
     member.steps_done = 3
     checkpoint = {"policy": member.policy_payload(), "learner": member.state_dict()}
-    # a single run resumes from it: weights and Adam moments
+    # a single run resumes from it: every tensor of its loss, every Adam moment and step count
     single = SACLearner(SACConfig(seed=1, **SMALL), task_preset("published"))
     single.load(checkpoint)
-    torch.testing.assert_close(single.net.mlp[0].weight, member.net.mlp[0].weight)
-    j = 0  # the first actor weight, in the stack and in the single run's optimiser
-    first = single.optimizer.param_groups[0]["params"][0]
-    torch.testing.assert_close(single.optimizer.state[first]["exp_avg"], group.optimizer.exp_avg[j][1])
-    assert float(single.optimizer.state[first]["step"]) == 3.0
-    # and so does a run of another stack
+    stacked = group.params[1]
+    for key, value in TensorDict.from_module(single.loss, as_module=False).items(include_nested=True,
+                                                                                  leaves_only=True):
+        assert torch.equal(value, stacked.get(key)), key
+    params = [p for g in single.optimizer.param_groups for p in g["params"]]
+    assert len(params) == len(group.optimizer.params) == 13
+    for j, p in enumerate(params):
+        state = single.optimizer.state[p]
+        assert torch.equal(state["exp_avg"], group.optimizer.exp_avg[j][1])
+        assert torch.equal(state["exp_avg_sq"], group.optimizer.exp_avg_sq[j][1])
+        assert float(state["step"]) == 3.0
+    # and so does a run of another stack, beside a run that took no step
     other = group_of([5, 1])
     other.members[1].load(checkpoint)
-    torch.testing.assert_close(other.params[1].get("log_alpha"), group.params[1].get("log_alpha"))
-    torch.testing.assert_close(other.optimizer.exp_avg_sq[j][1], group.optimizer.exp_avg_sq[j][1])
+    for key, value in stacked.items(include_nested=True, leaves_only=True):
+        assert torch.equal(other.params[1].get(key), value), key
+    for j in range(13):
+        assert torch.equal(other.optimizer.exp_avg_sq[j][1], group.optimizer.exp_avg_sq[j][1])
     assert float(other.optimizer.steps[1, 0]) == 3.0 and float(other.optimizer.steps[0, 0]) == 0.0
+    # the stack's learning stream comes back with the checkpoint's RNG state
+    state = group.rng_state(1)
+    other.set_rng_state(1, state)
+    assert torch.equal(other._learning.state, group._learning.state)
+
+
+def test_the_learning_stream_is_the_seeds_and_leaves_the_process_alone():
+    a, b, c = group_of([0, 1]), group_of([0, 1]), group_of([0, 2])
+    assert torch.equal(a._learning.state, b._learning.state) and not torch.equal(a._learning.state,
+                                                                                c._learning.state)
+    outer = torch.get_rng_state()
+    out_a, out_b = a.step([0, 1]), b.step([0, 1])  # randomness="same" aside, the same draws: the same step
+    assert torch.equal(torch.get_rng_state(), outer)
+    assert torch.equal(out_a["loss_actor"], out_b["loss_actor"])
 
 
 def test_a_non_finite_step_names_the_run_and_applies_nothing():
@@ -158,8 +186,10 @@ def test_train_sac_seeds_trains_a_stack_end_to_end_and_resumes(tmp_path):
         assert after["episodes"] >= 40 and after["gradient_steps"] > summaries[seed]["gradient_steps"]
 
 
-def test_seeds_refuses_a_name_and_a_repeated_seed(tmp_path):
+def test_seeds_refuses_what_a_stack_cannot_do_in_one_line(tmp_path):
     base = [sys.executable, str(ROOT / "recipes/sac/train_sac.py"), "--out-dir", str(tmp_path)]
-    for extra, says in ((["--seeds", "1", "1"], "twice"), (["--seeds", "1", "2", "--name", "x"], "--name")):
+    for extra, says in ((["--seeds", "1", "1"], "twice"), (["--seeds", "1", "2", "--name", "x"], "--name"),
+                        (["--seeds", "1", "2", "--seed", "3"], "--seed and --seeds"),
+                        (["--seeds", "1", "2", "--on-nonfinite", "skip"], "error: --seeds: stacked runs step")):
         done = subprocess.run(base + extra, capture_output=True, text=True, timeout=120)
-        assert done.returncode != 0 and says in done.stderr
+        assert done.returncode != 0 and says in done.stderr and "Traceback" not in done.stderr, done.stderr

@@ -219,6 +219,8 @@ def parse_seeds_args(defaults: RunConfig, argv: list[str] | None = None, descrip
         return [cfg]
     if len(set(seeds)) != len(seeds):
         raise SystemExit(f"error: --seeds lists a seed twice: {' '.join(map(str, seeds))}")
+    if cfg.seed != defaults.seed:
+        raise SystemExit("error: --seed and --seeds both given: --seeds lists every run's seed")
     if cfg.name:
         raise SystemExit("error: --name names one run; with --seeds each run takes its default name "
                          f"({dataclasses.replace(cfg, name='', seed=seeds[0]).run_name}, ...): drop --name")

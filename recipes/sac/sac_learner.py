@@ -13,16 +13,18 @@ It saves the host code around K steps, not their matrix products (60 % of a step
 ``python benchmarks/bench_sac_step.py --stacked 5``.
 
 Is a stacked run a single run?  Its step's arithmetic is (``tests/test_sac_stacked.py`` holds a stacked step to K
-single steps on the same minibatches and noise, to float32 rounding).  Its draws are not bit for bit: each run's
-minibatches and the actor's sampling noise come from the process's RNG stream, in another order than K processes
-would draw them (the same distributions; the noise independent across runs, vmap's ``randomness="different"``).
-Each run collects in its own RNG stream (`navrl.experiment.stacked_runs.RunRNG`), and its checkpoint is a single
-run's (`SACLearner.state_dict`): a stacked run resumes alone or in a stack.
+single steps on the same minibatches and noise, to float32 rounding: the runs' Adams are torch's fused kernel, a
+single run's the for-loop one).  Its draws are not bit for bit: the runs' minibatches and the actor's sampling noise
+come from the stack's learning stream (seeded by the runs' seeds, saved with every checkpoint), in another order
+than K processes would draw them (the same distributions; the noise independent across runs, vmap's
+``randomness="different"``).  Each run collects in its own RNG stream (`navrl.experiment.stacked_runs.RunRNG`), and
+its checkpoint is a single run's (`SACLearner.state_dict`): a stacked run resumes alone or in a stack.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -42,7 +44,7 @@ from tensordict import TensorDict, TensorDictBase
 from envs.navigation import NavigationConfig
 from navrl.experiment.export import policy_payload
 from navrl.experiment.learner import finite_step
-from navrl.experiment.stacked_runs import StackedGroup, check_stackable
+from navrl.experiment.stacked_runs import RunRNG, StackedGroup, check_stackable
 from navrl.vracer.learner import NonFiniteError, all_finite
 from navrl.vracer.stacked_adam import StackedAdam
 
@@ -216,7 +218,11 @@ class StackedSACGroup(StackedGroup):
         target, source = self.params.get("target_qvalue_network_params"), self.params.get("qvalue_network_params")
         self._polyak = [(target.get(k), source.get(k)) for k in target.keys(include_nested=True, leaves_only=True)]
         self._template = copy.deepcopy(self.members[0].loss)  # evaluated on each run's slice
+        self._template._make_vmap()  # its own critic ensemble calls (deepcopy keeps member 0's functions)
         self._losses = torch.vmap(self._run_losses, (0, 0), randomness=randomness)
+        # the stack's learning stream (minibatches and the actor's noise), from the runs' seeds; saved with each run
+        seed = int(hashlib.sha256(" ".join(str(c.seed) for c in configs).encode()).hexdigest()[:15], 16)
+        self._learning = RunRNG(torch.Generator().manual_seed(seed).get_state())
 
     def _run_losses(self, params: TensorDictBase, batch: TensorDictBase) -> torch.Tensor:
         """One run's `SACLoss` outputs (`STEP_KEYS`) with its parameters swapped into the template."""
@@ -232,9 +238,10 @@ class StackedSACGroup(StackedGroup):
         n = len(runs)
         selected = None if n == len(self.members) else torch.tensor(runs)
         params = self.params if selected is None else self.params[selected]
-        batch = torch.stack([self.members[k].buffer.sample() for k in runs])
-        with _vmappable_normal():
-            out = self._losses(params, batch)
+        with self._learning:
+            batch = torch.stack([self.members[k].buffer.sample() for k in runs])
+            with _vmappable_normal():
+                out = self._losses(params, batch)
         total = out[:, : len(LOSS_KEYS)].sum()
         self.optimizer.zero_grad()
         total.backward()
@@ -267,6 +274,18 @@ class StackedSACGroup(StackedGroup):
         """The stacked weights into each run's own modules: its collector acts with them."""
         for k, own in enumerate(self._own):
             own.update_(self.params[k])
+
+    def rng_state(self, index: int) -> dict:
+        """Run ``index``'s collection stream, and the stack's learning stream (``"learner"``)."""
+        return {**super().rng_state(index), "learner": self._learning.state.clone()}
+
+    def set_rng_state(self, index: int, state: dict) -> None:
+        """Restore run ``index``'s stream; the learning stream from its checkpoint when it has one (a single run's
+        has none: the seeded stream stands; the runs' checkpoints, saved at different episodes, hold different
+        snapshots of it: the last run loaded gives it)."""
+        super().set_rng_state(index, state)
+        if "learner" in state:
+            self._learning.state = state["learner"].clone()
 
     # -- one run's state in a single run's format -------------------------------------------------------------
     def export_run(self, index: int) -> None:
