@@ -186,10 +186,16 @@ def test_train_sac_seeds_trains_a_stack_end_to_end_and_resumes(tmp_path):
         assert after["episodes"] >= 40 and after["gradient_steps"] > summaries[seed]["gradient_steps"]
 
 
-def test_seeds_refuses_what_a_stack_cannot_do_in_one_line(tmp_path):
-    base = [sys.executable, str(ROOT / "recipes/sac/train_sac.py"), "--out-dir", str(tmp_path)]
-    for extra, says in ((["--seeds", "1", "1"], "twice"), (["--seeds", "1", "2", "--name", "x"], "--name"),
-                        (["--seeds", "1", "2", "--seed", "3"], "--seed and --seeds"),
-                        (["--seeds", "1", "2", "--on-nonfinite", "skip"], "error: --seeds: stacked runs step")):
-        done = subprocess.run(base + extra, capture_output=True, text=True, timeout=120)
-        assert done.returncode != 0 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
+def test_seeds_refuses_what_a_stack_cannot_do_in_one_line():
+    """Each refusal is one ``error:`` line (SystemExit's message, no traceback), before any run directory exists."""
+    from navrl.experiment.config import parse_seeds_args
+
+    for argv, says in ((["--seeds", "1", "1"], "twice"), (["--seeds", "1", "2", "--name", "x"], "--name"),
+                       (["--seeds", "1", "2", "--seed", "3"], "--seed and --seeds"),
+                       (["--seeds", "1", "2", "--on-nonfinite", "skip"], "error: --seeds: stacked runs step"),
+                       (["--seeds", "1", "2", "--device", "cuda"], "error: --seeds: stacked runs train on the CPU")):
+        with pytest.raises(SystemExit) as err:
+            parse_seeds_args(SACConfig(), argv)
+        assert str(err.value.code).startswith("error:") and says in str(err.value.code), err.value.code
+    assert [c.seed for c in parse_seeds_args(SACConfig(), ["--seeds", "4", "2"])] == [4, 2]
+    assert [c.workers for c in parse_seeds_args(SACConfig(), ["--seeds", "4", "2", "--workers", "3"])] == [0, 0]

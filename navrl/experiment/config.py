@@ -12,12 +12,16 @@ import argparse
 import dataclasses
 import math
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import ClassVar
 
-from envs.navigation import TASKS, NavigationConfig, task_preset
+import torch
 
-__all__ = ["EVAL_SEED", "LETTER_VRACER", "RunConfig", "VRACERConfig", "parse_args", "smarties_2020", "smarties_memory",
-           "task_of"]
+from envs.navigation import TASKS, NavigationConfig, task_preset
+from envs.navigation.sensors import observation_dim
+
+__all__ = ["EVAL_SEED", "LETTER_VRACER", "PER_RUN_FIELDS", "RunConfig", "VRACERConfig", "check_stackable",
+           "parse_args", "parse_seeds_args", "smarties_2020", "smarties_memory", "task_of"]
 
 EVAL_SEED = 20_210_412  # distinct from every training seed; the same as recipes/evaluate.py
 
@@ -190,8 +194,6 @@ def smarties_2020(sensors: str, action_dim: int = 1) -> dict:
 
     N and N_min = N follow from the observation's size (`smarties_memory`); C = sqrt(dim A / 2); beta's rate
     0.1 B / N (smarties divides by max(N, stored steps), which exceeds N by less than an episode)."""
-    from envs.navigation.sensors import observation_dim
-
     n = smarties_memory(observation_dim(sensors), action_dim)
     batch = 256
     return {"lr": 1e-4, "memory_size": n, "warmup_frames": n, "frames_per_gradient_step": 1.0, "batch_size": batch,
@@ -199,6 +201,43 @@ def smarties_2020(sensors: str, action_dim: int = 1) -> dict:
             "anneal_clip": False, "kl_direction": "current_behavior", "penalty": "smarties", "initial_beta": 1e-4,
             "beta_rate": 0.1 * batch / n, "hidden": (128, 128), "activation": "softsign", "init_std": math.sqrt(0.2),
             "standardisation": "smarties"}
+
+
+#: config fields that may differ between stacked runs; every other field (network, every learner
+#: hyper-parameter, collection sizes) must be equal, since the runs share one stacked network and learner step.
+#: ``sensors`` may differ between sensor sets of one observation size (vorticity and velocity: 4 values), since
+#: each run has its own env and collector and the network and memories only see the size
+PER_RUN_FIELDS = frozenset({"seed", "episodes", "name", "out_dir", "resume", "eval_every", "eval_episodes",
+                            "final_eval_episodes", "checkpoint_every", "progress", "sensors"})
+
+
+def check_stackable(configs: list[RunConfig]) -> None:
+    """Raise a clear error unless the configs can train as one stack (see `PER_RUN_FIELDS`): V-RACER's
+    (`navrl.experiment.stacked_runs`) or SAC's (``recipes/sac/sac_learner.py``)."""
+    if not configs:
+        raise ValueError("train_many needs at least one config")
+    first = asdict(configs[0])
+    for cfg in configs:
+        differ = sorted(k for k, v in asdict(cfg).items() if k not in PER_RUN_FIELDS and v != first[k])
+        if differ:
+            raise ValueError(f"stacked runs must share {', '.join(differ)} (only {sorted(PER_RUN_FIELDS)} may "
+                             f"differ): {cfg.run_name} differs from {configs[0].run_name}")
+        if cfg.workers != 0 or getattr(cfg, "backend", "local") != "local":
+            raise ValueError("stacked runs collect in-process (their results equal train(cfg) with workers=0): "
+                             "set workers=0 and the local backend")
+        if observation_dim(cfg.sensors) != observation_dim(configs[0].sensors):
+            raise ValueError(f"stacked runs need one observation size: {cfg.sensors} gives "
+                             f"{observation_dim(cfg.sensors)} values, {configs[0].sensors} "
+                             f"{observation_dim(configs[0].sensors)}; train them in separate stacks")
+        if cfg.on_nonfinite != "stop":
+            raise ValueError("stacked runs step together and stop at a non-finite step (on_nonfinite='stop'); "
+                             "train a run alone to skip such minibatches")
+        if torch.device(cfg.device).type != "cpu":
+            raise ValueError(f"stacked runs train on the CPU (device={cfg.device!r} is not supported yet: the "
+                             "per-run acting views and the memory arena are host-side); use train(cfg) per run")
+    names = [str(Path(c.out_dir) / c.run_name) for c in configs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two stacked runs would write to the same directory: {names}")
 
 
 def parse_args(defaults: RunConfig, argv: list[str] | None = None, description: str | None = None) -> RunConfig:
@@ -224,7 +263,12 @@ def parse_seeds_args(defaults: RunConfig, argv: list[str] | None = None, descrip
     if cfg.name:
         raise SystemExit("error: --name names one run; with --seeds each run takes its default name "
                          f"({dataclasses.replace(cfg, name='', seed=seeds[0]).run_name}, ...): drop --name")
-    return [dataclasses.replace(cfg, seed=int(s), workers=0) for s in seeds]
+    configs = [dataclasses.replace(cfg, seed=int(s), workers=0) for s in seeds]
+    try:
+        check_stackable(configs)
+    except ValueError as err:
+        raise SystemExit(f"error: --seeds: {err}") from None
+    return configs
 
 
 def _parse(defaults: RunConfig, argv: list[str] | None, description: str | None, seeds: bool

@@ -22,16 +22,14 @@ from __future__ import annotations
 
 import dataclasses
 import random
-from dataclasses import asdict
 from functools import partial
-from pathlib import Path
 
 import torch
 from tensordict import TensorDictBase
 
-from navrl.experiment.config import VRACERConfig
+from navrl.experiment.config import PER_RUN_FIELDS, VRACERConfig, check_stackable
 from navrl.experiment.export import policy_payload
-from navrl.experiment.factories import make_buffer, make_network, make_vracer_learner, observation_dim
+from navrl.experiment.factories import make_buffer, make_network, make_vracer_learner
 from navrl.experiment.learner import SingleLearner, VRACERLearner, learner_state
 from navrl.experiment.training import train_runs
 from navrl.vracer.arena import ArenaEpisodeStorage, MemoryArena
@@ -43,42 +41,6 @@ from navrl.vracer.stacked_learner import StackedVRACER
 
 __all__ = ["PER_RUN_FIELDS", "RunRNG", "StackedGroup", "StackedRunLearner", "StackedVRACERGroup", "check_stackable",
            "configs_for_seeds", "train_many"]
-
-#: config fields that may differ between stacked runs; every other field (network, every learner
-#: hyper-parameter, collection sizes) must be equal, since the runs share one stacked network and learner step.
-#: ``sensors`` may differ between sensor sets of one observation size (vorticity and velocity: 4 values), since
-#: each run has its own env and collector and the network and memories only see the size
-PER_RUN_FIELDS = frozenset({"seed", "episodes", "name", "out_dir", "resume", "eval_every", "eval_episodes",
-                            "final_eval_episodes", "checkpoint_every", "progress", "sensors"})
-
-
-def check_stackable(configs: list[VRACERConfig]) -> None:
-    """Raise a clear error unless the configs can train as one stack (see `PER_RUN_FIELDS`)."""
-    if not configs:
-        raise ValueError("train_many needs at least one config")
-    first = asdict(configs[0])
-    for cfg in configs:
-        differ = sorted(k for k, v in asdict(cfg).items() if k not in PER_RUN_FIELDS and v != first[k])
-        if differ:
-            raise ValueError(f"stacked runs must share {', '.join(differ)} (only {sorted(PER_RUN_FIELDS)} may "
-                             f"differ): {cfg.run_name} differs from {configs[0].run_name}")
-        if cfg.workers != 0 or getattr(cfg, "backend", "local") != "local":
-            raise ValueError("stacked runs collect in-process (their results equal train(cfg) with workers=0): "
-                             "set workers=0 and the local backend")
-        if observation_dim(cfg.sensors) != observation_dim(configs[0].sensors):
-            raise ValueError(f"stacked runs need one observation size: {cfg.sensors} gives "
-                             f"{observation_dim(cfg.sensors)} values, {configs[0].sensors} "
-                             f"{observation_dim(configs[0].sensors)}; train them in separate stacks")
-        if cfg.on_nonfinite != "stop":
-            raise ValueError("stacked runs step together and stop at a non-finite step (on_nonfinite='stop'); "
-                             "train a run alone to skip such minibatches")
-        if torch.device(cfg.device).type != "cpu":
-            raise ValueError(f"stacked runs train on the CPU (device={cfg.device!r} is not supported yet: the "
-                             "per-run acting views and the memory arena are host-side); use train(cfg) per run")
-    names = [str(Path(c.out_dir) / c.run_name) for c in configs]
-    if len(set(names)) != len(names):
-        raise ValueError(f"two stacked runs would write to the same directory: {names}")
-
 
 class RunRNG:
     """One run's global-torch-RNG stream, swapped in around what the run draws from it (its policy's exploration

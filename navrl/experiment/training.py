@@ -362,14 +362,6 @@ def main(defaults: RunConfig, make_learner: LearnerFactory, description: str | N
     also takes ``--seeds S [S ...]``: those seeds' runs train as one stack in this process (`train_runs`)."""
     configs = ([parse_args(defaults, argv, description=description)] if stacked is None
                else parse_seeds_args(defaults, argv, description=description))
-    if len(configs) > 1:
-        from .stacked_runs import check_stackable  # (it imports this module)
-
-        try:
-            check_stackable(configs)
-        except ValueError as err:
-            print(f"error: --seeds: {err}", file=sys.stderr)
-            return 1
     try:
         if len(configs) == 1:
             train(configs[0], make_learner)
