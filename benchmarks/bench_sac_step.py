@@ -114,30 +114,42 @@ def stacked(cfg, args, origin: dict) -> int:
     for fn in arms.values():
         for _ in range(10):
             fn()
-    rounds = {name: [] for name in arms}
     print(f"load average {load_before}; {k} runs, hidden {tuple(args.hidden)}, {args.threads} thread(s); "
           f"milliseconds per run step")
+    rounds = interleaved(arms, args, per=k)
+    med = {name: statistics.median(v) for name, v in rounds.items()}
+    speedup = med["singles"] / med["stacked"]
+    print(f"median per run step: single {med['singles']:.2f} ms ({1e3 / med['singles']:.0f} steps/s), stacked "
+          f"{med['stacked']:.2f} ms ({1e3 / med['stacked']:.0f} steps/s): {speedup:.2f}x")
+    write_record(args, origin, load_before, runs=k, milliseconds_per_run_step=rounds,
+                 median_milliseconds_per_run_step=med, speedup=speedup)
+    return 0
+
+
+def interleaved(arms: dict, args, per: int = 1) -> dict[str, list[float]]:
+    """``--rounds`` rounds of ``--steps`` calls of each arm in turn; milliseconds per call (over `per`) by arm."""
+    rounds = {name: [] for name in arms}
     for r in range(args.rounds):
         for name, fn in arms.items():
             t = time.perf_counter()
             for _ in range(args.steps):
                 fn()
-            rounds[name].append((time.perf_counter() - t) / args.steps / k * 1e3)
-        print(f"round {r}: {k} single steps {rounds['singles'][-1]:6.2f} ms   stacked {rounds['stacked'][-1]:6.2f} ms")
-    med = {name: statistics.median(v) for name, v in rounds.items()}
-    speedup = med["singles"] / med["stacked"]
-    print(f"median per run step: single {med['singles']:.2f} ms ({1e3 / med['singles']:.0f} steps/s), stacked "
-          f"{med['stacked']:.2f} ms ({1e3 / med['stacked']:.0f} steps/s): {speedup:.2f}x")
-    if args.record:
-        args.record.parent.mkdir(parents=True, exist_ok=True)
-        args.record.write_text(json.dumps({
-            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus",
-            "torch": torch.__version__, "threads": args.threads, "hidden": args.hidden, "runs": k,
-            "steps_per_round": args.steps, "load_average_before": load_before, "load_average_after": os.getloadavg(),
-            "milliseconds_per_run_step": rounds, "median_milliseconds_per_run_step": med, "speedup": speedup,
-            "date": time.strftime("%Y-%m-%d %H:%M %Z"), "provenance": origin}, indent=2) + "\n")
-        print(f"record: {args.record}")
-    return 0
+            rounds[name].append((time.perf_counter() - t) / args.steps / per * 1e3)
+        print(f"round {r}: " + "   ".join(f"{name} {v[-1]:6.2f} ms" for name, v in rounds.items()), flush=True)
+    return rounds
+
+
+def write_record(args, origin: dict, load_before, **figures) -> None:
+    """``--record``: the figures with the machine, torch, threads, widths, load before and after, date, commit."""
+    if not args.record:
+        return
+    args.record.parent.mkdir(parents=True, exist_ok=True)
+    args.record.write_text(json.dumps({
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus",
+        "torch": torch.__version__, "threads": args.threads, "hidden": args.hidden, "steps_per_round": args.steps,
+        "load_average_before": load_before, "load_average_after": os.getloadavg(), **figures,
+        "date": time.strftime("%Y-%m-%d %H:%M %Z"), "provenance": origin}, indent=2) + "\n")
+    print(f"record: {args.record}")
 
 
 def compiled_update(learner):
@@ -166,27 +178,13 @@ def compare(eager, other, args, origin: dict) -> int:
     warmup = time.perf_counter() - start
     for _ in range(20):
         eager.step()
-    rounds = {"eager": [], "compiled": []}
     print(f"load average {load_before}; compiled update warmed up in {warmup:.0f} s; {args.threads} thread(s)")
-    for r in range(args.rounds):
-        for name, fn in (("eager", eager.step), ("compiled", compiled)):
-            t = time.perf_counter()
-            for _ in range(args.steps):
-                fn()
-            rounds[name].append((time.perf_counter() - t) / args.steps * 1e3)
-        print(f"round {r}: eager {rounds['eager'][-1]:6.2f} ms   compiled {rounds['compiled'][-1]:6.2f} ms")
+    rounds = interleaved({"eager": eager.step, "compiled": compiled}, args)
     med = {k: statistics.median(v) for k, v in rounds.items()}
     print(f"median: eager {med['eager']:.2f} ms ({1e3 / med['eager']:.0f} steps/s), compiled {med['compiled']:.2f} ms"
           f" ({1e3 / med['compiled']:.0f} steps/s); compiled / eager time {med['compiled'] / med['eager']:.2f}")
-    if args.record:
-        args.record.parent.mkdir(parents=True, exist_ok=True)
-        args.record.write_text(json.dumps({
-            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus",
-            "torch": torch.__version__, "threads": args.threads, "hidden": args.hidden, "steps_per_round": args.steps,
-            "load_average_before": load_before, "load_average_after": os.getloadavg(),
-            "compile_warmup_seconds": warmup, "milliseconds_per_step": rounds, "median_milliseconds": med,
-            "date": time.strftime("%Y-%m-%d %H:%M %Z"), "provenance": origin}, indent=2) + "\n")
-        print(f"record: {args.record}")
+    write_record(args, origin, load_before, compile_warmup_seconds=warmup, milliseconds_per_step=rounds,
+                 median_milliseconds=med)
     return 0
 
 
