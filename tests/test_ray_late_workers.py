@@ -20,6 +20,7 @@ from navrl.experiment.single_run import train
 
 
 @pytest.mark.ray
+@pytest.mark.slow  # 70 s asleep by design; the test below holds the deadline to ours in the default suite
 def test_a_worker_that_joins_the_weight_sync_late_still_joins(tmp_path, monkeypatch):
     """A worker that reaches the weight-sync rendezvous 70 s late (past TorchRL's fixed 60 s, as a worker started
     late on a busy machine or a slow cluster does) joins within the default --ray-connect-timeout, and the run
@@ -41,7 +42,8 @@ def test_a_worker_that_joins_the_weight_sync_late_still_joins(tmp_path, monkeypa
 @pytest.mark.ray
 def test_a_worker_later_than_the_limit_stops_the_run_with_one_line(tmp_path, monkeypatch):
     """Past --ray-connect-timeout the run stops with one line: which worker, what it waited for and how long, and
-    how to continue (no checkpoint yet here: rerun the command) -- not TorchRL's DistStoreError traceback."""
+    how to continue (no checkpoint yet here: rerun the command) -- not TorchRL's DistStoreError traceback. A worker
+    30 s late would join within TorchRL's own 60 s: stopping at 8 s shows the deadline in force is ours."""
     pytest.importorskip("ray")
     import navrl.backends.ray_collectors as ray_collectors
 
