@@ -44,6 +44,7 @@ def replay(learner: SACLearner, batches: list) -> None:
     learner.buffer.sample = lambda *a, **k: next(it).clone()
 
 
+@pytest.mark.numerics
 def test_randn_draws_what_the_normal_distribution_draws():
     """The stacked step swaps Normal's in-place noise for torch.randn (vmap refuses the former): the same numbers."""
     from torch.distributions.utils import _standard_normal
@@ -55,6 +56,7 @@ def test_randn_draws_what_the_normal_distribution_draws():
     assert torch.equal(a, b)
 
 
+@pytest.mark.numerics
 def test_a_stacked_step_is_k_single_steps_on_the_same_minibatches_and_noise():
     group = group_of([0, 1, 2])
     singles = [SACLearner(SACConfig(seed=s, **SMALL), task_preset("published")) for s in (0, 1, 2)]  # built alike
@@ -103,6 +105,7 @@ def test_runs_draw_their_own_noise():
     assert out["loss_actor"][0] != out["loss_actor"][1]
 
 
+@pytest.mark.numerics
 def test_a_stacked_runs_checkpoint_is_a_single_runs():
     group = group_of([0, 1])
     for _ in range(3):

@@ -127,6 +127,10 @@ def make_collector(cfg: RunConfig, policy, seed: int):
                            **env_kw) for w in range(cfg.workers)]
         # num_threads: this process keeps the threads the loop gave it (``--threads``); left out, TorchRL sets it to
         # its threads minus the workers, one on two cores.  Each worker process keeps one thread.
+        # sync (the scheme's default): the trainer waits until the worker has applied new weights before it asks
+        # for the next batch, so the next batch starts with them. Without the wait (sync=False: about half of the
+        # weight sync's 0.67 s in a 37 s window, docs/benchmarks.md) the worker's thread applying them races its
+        # first policy call, and an idle machine's runs no longer repeat each other (docs/training.md).
         return cls(env_fns, policy, weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
                    num_threads=torch.get_num_threads(), num_sub_threads=1, **kwargs)
 
