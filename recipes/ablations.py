@@ -27,10 +27,10 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import subprocess
 import sys
 from pathlib import Path
 
+from navrl.experiment.child_processes import run_child
 from navrl.experiment.provenance import provenance
 from navrl.studies.ablations import (
     ABLATIONS,
@@ -104,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
         print(" ".join(cmd[1:]), flush=True)
         # the study's own script, with this ablation's arguments, from the repository root: its records then name
         # the files relative to it (and the wake by its name), not where this checkout is
-        return subprocess.run(cmd, cwd=ROOT).returncode
+        # a Ctrl-C reaches the study itself, which saves its checkpoints; this process only waits for it
+        return run_child(cmd, cwd=ROOT)
 
     if args.command == "wakes":
         return wake_table(args.results, origin)

@@ -257,8 +257,7 @@ def test_a_flow_ablation_generates_its_wake_with_the_threads_asked_for(monkeypat
     calls = []
     monkeypatch.setattr(Ablation, "flow_path", lambda self, data_dir, generate=False, threads=1:
                         calls.append(("wake", self.name, generate, threads)) or Path("w.h5"))
-    monkeypatch.setattr(recipe.subprocess, "run", lambda cmd, **kw: calls.append(("train", cmd, kw))
-                        or subprocess.CompletedProcess(cmd, 0))
+    monkeypatch.setattr(recipe, "run_child", lambda cmd, **kw: calls.append(("train", cmd, kw)) or 0)
     assert recipe.main(["run", "vorticity_re100", "--wake-threads", "2", "--", "--seeds", "3"]) == 0
     assert calls[0] == ("wake", "vorticity_re100", True, 2)  # generated first (the command then names it)
     _, cmd, kw = calls[-1]

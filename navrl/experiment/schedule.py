@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 from navrl.experiment.config import VRACERConfig
 
+from .child_processes import ctrl_c_goes_to_children
 from .factories import observation_dim
 from .stacked_runs import train_many
 
@@ -152,23 +153,26 @@ def train_in_processes(plans: Sequence[ProcessPlan]) -> list[dict]:
         p.start()
     reports: dict[int, dict] = {}
     ended: dict[int, float] = {}
-    try:
-        while len(ended) < len(procs):
+    # a Ctrl-C reaches the processes themselves: each stops after its batch and saves its checkpoints; this one
+    # only waits for them (its clean-up below would otherwise terminate them before they save)
+    with ctrl_c_goes_to_children():
+        try:
+            while len(ended) < len(procs):
+                while not results.empty():
+                    i, report = results.get()
+                    reports[i] = report
+                for i, p in enumerate(procs):
+                    if i not in ended and not p.is_alive():
+                        ended[i] = time.perf_counter() - t0
+                time.sleep(0.5)
             while not results.empty():
                 i, report = results.get()
                 reports[i] = report
-            for i, p in enumerate(procs):
-                if i not in ended and not p.is_alive():
-                    ended[i] = time.perf_counter() - t0
-            time.sleep(0.5)
-        while not results.empty():
-            i, report = results.get()
-            reports[i] = report
-    finally:
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-            p.join()
+        finally:
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+                p.join()
     failed = []
     out = []
     for i, (plan, p) in enumerate(zip(plans, procs, strict=True)):
