@@ -1,6 +1,7 @@
-"""A Ctrl-C through a parent that waits for its children (`navrl.experiment.child_processes`): the children, which
-hear it too, finish what they do on it (a training run: its checkpoint) before the parent returns; neither
-`subprocess.run` nor a `multiprocessing` parent's clean-up lets them."""
+"""A Ctrl-C through a parent that waits for its children (`navrl.experiment.child_processes`, and the thread pool of
+`recipes/compare_learners.py`): the children, which hear it too, finish what they do on it (a training run: its
+checkpoint) before the parent returns; neither `subprocess.run` nor a `multiprocessing` parent's clean-up lets them,
+and the thread pool starts none of the jobs still queued."""
 
 from __future__ import annotations
 
@@ -73,3 +74,40 @@ def test_a_ctrl_c_to_the_group_lets_the_children_finish_saving(tmp_path, parent)
     rc = proc.wait(timeout=60)
     assert (tmp_path / "saved").exists(), "the parent stopped its child before the child finished on the Ctrl-C"
     assert rc == (130 if parent == "run_child" else 0), rc  # run_child returns the child's exit code
+
+
+
+#: `recipes/compare_learners.py full` on two swimmers, one at a time, each "training" the child above
+QUEUE_PARENT = """
+import argparse, importlib.util, sys
+from pathlib import Path
+out, code = Path(sys.argv[1]), sys.argv[2]
+spec = importlib.util.spec_from_file_location("compare_learners", "recipes/compare_learners.py")
+cl = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(cl)
+cl.full_command = lambda swimmer, *rest: (out / swimmer).mkdir() or [sys.executable, "-c", code, str(out / swimmer)]
+args = argparse.Namespace(swimmers=["flow_blind", "vorticity"], seeds=[0], runs=out / "runs", processes=1,
+                          task="published", recipe_args=[])
+sys.exit(cl.train_full(args))
+"""
+
+
+def test_a_ctrl_c_through_compare_learners_lets_the_running_stack_save_and_starts_no_more(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(QUEUE_PARENT)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path), CHILD], cwd=ROOT, stdout=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "flow_blind" / "ready").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, "the first stack did not start"
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert (tmp_path / "flow_blind" / "saved").exists(), "the running stack was stopped before it saved"
+    assert not (tmp_path / "vorticity").exists(), "the queued stack started after the Ctrl-C"
+    assert proc.returncode == 130 and "stopped by Ctrl-C" in out, (proc.returncode, out)
