@@ -90,11 +90,8 @@ def train_full(args: argparse.Namespace) -> int:
               f"{(time.time() - t0) / 3600:.1f} h", flush=True)
         return rc
 
-    try:
-        with ThreadPoolExecutor(max(1, args.processes)) as pool:
-            return int(any(list(pool.map(one, jobs))))
-    except KeyboardInterrupt:
-        return _stopped()
+    results = _run_queue(one, jobs, max(1, args.processes))
+    return 130 if results is None else int(any(results))
 
 
 def _episodes(run: Path) -> int:
@@ -125,22 +122,23 @@ def train_all(args: argparse.Namespace) -> int:
               flush=True)
         return name, rc
 
+    results = _run_queue(one, jobs, args.processes)
+    return 130 if results is None else int(any(rc for _, rc in results))
+
+
+def _run_queue(one, jobs: list, processes: int) -> list | None:
+    """``[one(job) for job in jobs]``, `processes` at a time on threads; None after a Ctrl-C.  The terminal's Ctrl-C
+    reached the trainings too, and each stops after its batch with a checkpoint; the pool's threads wait for them (a
+    thread's wait is not interrupted), and `Executor.map` cancels the jobs not yet begun when the KeyboardInterrupt
+    leaves it.  Unlike `navrl.experiment.child_processes`' parents this one cannot ignore SIGINT while it waits: the
+    trainings it starts later would inherit the ignoring."""
     try:
-        with ThreadPoolExecutor(args.processes) as pool:
-            results = list(pool.map(one, jobs))
+        with ThreadPoolExecutor(processes) as pool:
+            return list(pool.map(one, jobs))
     except KeyboardInterrupt:
-        return _stopped()
-    return int(any(rc for _, rc in results))
-
-
-def _stopped() -> int:
-    """After a Ctrl-C.  The terminal's Ctrl-C reached the trainings too, and each stops after its batch with a
-    checkpoint; the pool's threads wait for them (a thread's wait is not interrupted), and `Executor.map` cancels the
-    jobs not yet begun when the KeyboardInterrupt leaves it.  Unlike `navrl.experiment.child_processes`' parents this
-    one cannot ignore SIGINT while it waits: the trainings it starts later would inherit the ignoring."""
-    print("stopped by Ctrl-C: the runs that were training saved their checkpoints, the queued ones were not started; "
-          "the same command continues", flush=True)
-    return 130
+        print("stopped by Ctrl-C: the runs that were training saved their checkpoints, the queued ones were not "
+              "started; the same command continues", flush=True)
+        return None
 
 
 def table(args: argparse.Namespace, origin: dict) -> int:

@@ -76,7 +76,6 @@ def test_a_ctrl_c_to_the_group_lets_the_children_finish_saving(tmp_path, parent)
     assert rc == (130 if parent == "run_child" else 0), rc  # run_child returns the child's exit code
 
 
-
 #: `recipes/compare_learners.py full` on two swimmers, one at a time, each "training" the child above
 QUEUE_PARENT = """
 import argparse, importlib.util, sys
