@@ -29,7 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(sensors="flow_blind", envs_per_worker=16, frames_per_batch=128, warmup_frames=600, batch_size=64,
             memory_size=4096, eval_every=10**6, eval_episodes=16, final_eval_episodes=32, checkpoint_every=50,
             compile=False, progress=False)
-ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+# a worker killed between the trainer's liveness check and its weight update leaves the trainer waiting for the
+# acknowledgement for TorchRL's WEIGHT_SYNC_TIMEOUT (60 s) before the death is seen (docs/training.md, "Faults"):
+# 10 s here, so that the race costs the suite less (a live worker on a tiny run acknowledges in milliseconds)
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WEIGHT_SYNC_TIMEOUT": "10"}
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
