@@ -115,8 +115,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="output folder (default runs/study_<task>, git-ignored; the committed studies are "
                         "results/study_<task>)")
     p.add_argument("--quick", action="store_true", help="small budget, every figure, < 15 min on 2 cores")
-    p.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE",
-                   help="override VRACERConfig fields of every run, e.g. --set warmup_frames=4096 lr=3e-4")
+    p.add_argument("--set", nargs="*", action="extend", default=[], metavar="NAME=VALUE",
+                   help="override VRACERConfig fields of every run, e.g. --set warmup_frames=4096 lr=3e-4; "
+                        "repeated --set add up (an ablation's own and yours after --), the last value of a name wins")
     preset = p.add_mutually_exclusive_group()
     preset.add_argument("--letter-vracer", action="store_true",
                         help="the letter's V-RACER values for every run (navrl.experiment.config.LETTER_VRACER: " +

@@ -180,6 +180,11 @@ def test_options():
         reproduce.parse_args(["--set", "no_such_field=1"])
     assert reproduce.parse_args(["--letter-vracer"]).overrides == reproduce.LETTER_VRACER
     assert reproduce.parse_args(["--letter-vracer", "--set", "lr=2e-4"]).overrides["lr"] == 2e-4
+    # repeated --set add up (an ablation's own change, then a user's after --), the last value of a name winning
+    twice = reproduce.parse_args(["--set", "timeouts=terminal", "lr=2e-4", "--set", "checkpoint_every=100", "lr=1e-4"])
+    assert twice.overrides == {"timeouts": "terminal", "lr": 1e-4, "checkpoint_every": 100}
+    with pytest.raises(SystemExit):  # a misspelt boolean is an error, not False
+        reproduce.parse_args(["--set", "compile=ture"])
     # the published task by default, written under the git-ignored runs/ (never into the committed results/)
     assert args.task == "published" and all(c.task == "published" for c in configs["velocity"])
     assert args.out == Path("runs") / "study_published"

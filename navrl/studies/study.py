@@ -42,6 +42,9 @@ Evaluations = dict[str, list[tuple[VRACERConfig, EvaluationResult]]]
 
 
 # ---------------------------------------------------------------------------------------------------- the runs
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
 def parse_overrides(items: list[str]) -> dict:
     """`NAME=VALUE` pairs as typed `VRACERConfig` fields (bools: true/false; tuples: comma-separated numbers of
     the field's type, e.g. ``hidden=64,64`` or ``area=-2,28,-10,10``).
@@ -55,7 +58,9 @@ def parse_overrides(items: list[str]) -> dict:
             raise ValueError(f"--set {item!r}: expected NAME=VALUE with NAME a VRACERConfig field")
         kind = type(defaults[name])
         if kind is bool:
-            out[name] = text.lower() in ("1", "true", "yes", "on")
+            if text.lower() not in _TRUE + _FALSE:
+                raise ValueError(f"--set {item!r}: {name} is true or false (one of {', '.join(_TRUE + _FALSE)})")
+            out[name] = text.lower() in _TRUE
         elif kind is tuple:
             of = next(f for f in dataclasses.fields(VRACERConfig) if f.name == name).metadata.get("type", int)
             out[name] = tuple(of(v) for v in text.split(","))
