@@ -7,12 +7,13 @@
 import glob
 import json
 import sys
+from pathlib import Path
 
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from navrl.experiment.export import tensorboard_series
 
 run, source = sys.argv[1], sys.argv[2]
-events = EventAccumulator(glob.glob(f"{run}/tensorboard/**/events*", recursive=True)[0], size_guidance={"scalars": 0})
-events.Reload()
-evaluations = [{"episode": s.step, "success_rate": s.value, "wall_seconds": w.value}
-               for s, w in zip(events.Scalars("eval/success_rate"), events.Scalars("eval/wall_seconds"), strict=True)]
+events = Path(glob.glob(f"{run}/tensorboard/**/events*", recursive=True)[0]).parent
+series = tensorboard_series(events, ("eval/success_rate", "eval/wall_seconds"))
+evaluations = [{"episode": step, "success_rate": s, "wall_seconds": w}
+               for (step, s), (_, w) in zip(series["eval/success_rate"], series["eval/wall_seconds"], strict=True)]
 print(json.dumps({"source": source, "periodic_evaluations": evaluations}, indent=1))

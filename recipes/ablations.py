@@ -5,7 +5,7 @@
     python recipes/ablations.py run flow_blind_large_area --wake-threads 2 -- --seeds 2 --processes 2 --threads 1
     python recipes/ablations.py table                                 # every finished ablation vs its baseline
     python recipes/ablations.py wakes                                 # success against Re, the four swimmers
-    python recipes/ablations.py status [NAME ...]                     # where unfinished ones stand (wake, seeds)
+    python recipes/ablations.py status [NAME ...]                     # where unfinished ones stand, seed by seed
 
 `run` is `recipes/reproduce.py` on the ablation's swimmer with its change (extra arguments after `--` go to
 reproduce.py, e.g. `-- --resume` or `-- --processes 1`); the baseline of an ablation on task T is
@@ -18,8 +18,9 @@ resumable; `envs.flow.wakes`), then trains and evaluates on it, naming the wake 
 the Reynolds family's velocity results and `results/reynolds/middle_rows/`, the study's flow-blind and vorticity
 policies unchanged on the other wakes) into `results/ablations/wake_share.csv`, `.json` and
 `figures/wake_share.png`, and prints it as Markdown.  `status` says where training ablations stand from their
-files alone (the wake's solver checkpoint, each seed's training checkpoint), for one trained over several
-sittings: by default every one that has begun and not landed.
+files alone (the wake's solver checkpoint, each seed's training checkpoint and its last periodic evaluation), for
+one trained over several sittings: by default every one that has begun and not landed, or landed with fewer seeds
+while the others train.
 """
 
 from __future__ import annotations
@@ -157,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def print_status(names: list[str], results: Path, wakes: Path) -> int:
-    """Print `ablation_status` for the named ablations, or for every training ablation begun and not landed."""
+    """Print `ablation_status` for the named ablations, or for every training ablation begun and not landed, or
+    landed with seeds still training (a row landed at 2 seeds whose seeds 2-4 are under way)."""
     unknown = [n for n in names if n not in ABLATIONS]
     if unknown:
         print(f"unknown ablation(s): {', '.join(unknown)} (see: python recipes/ablations.py list)", file=sys.stderr)
@@ -167,14 +169,15 @@ def print_status(names: list[str], results: Path, wakes: Path) -> int:
     for a in chosen:
         st = ablation_status(a, results, wakes)
         begun = st["wake"] not in (None, "not started") or any(v != "not started" for v in st["runs"].values())
-        if not names and (st["landed"] or not begun):
+        if not names and ((st["landed"] and not st["in_progress"]) or not begun):
             continue
-        runs = ", ".join(f"seed {k}: {v}" for k, v in st["runs"].items())
-        print(f"{a.name}: {'landed' if st['landed'] else 'not landed'}"
+        runs = "; ".join(f"seed {k}: {v}" for k, v in st["runs"].items())
+        landed = st["landed"]
+        print(f"{a.name}: " + (f"landed (seeds {', '.join(map(str, landed))})" if landed else "not landed")
               + (f"; wake {st['wake']}" if st["wake"] is not None else "") + f"; {runs}")
         shown += 1
     if not shown:
-        print("no training ablation under way (every one begun has landed)")
+        print("no training ablation under way (every one begun has landed, every seed begun has finished)")
     return 0
 
 

@@ -291,9 +291,23 @@ def test_status_says_where_an_ablation_trained_over_sittings_stands(tmp_path):
     args = ("status", "--results", str(tmp_path / "results"), "--wakes", str(tmp_path / "wakes"))
     done = _recipe(*args)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert ("flow_blind_large_area: not landed; wake spinup at t = 12.5 D/U∞; seed 0: finished, "
-            "seed 1: 40 episodes of 100, seed 2: not started") in done.stdout
+    assert ("flow_blind_large_area: not landed; wake spinup at t = 12.5 D/U∞; seed 0: finished; "
+            "seed 1: 40 episodes of 100; seed 2: not started") in done.stdout
     assert "vorticity_re100" not in done.stdout  # not begun: left out unless named
+    # seed 1's periodic evaluations, as a run logs them: the last one up to its checkpoint is said (the one at 60
+    # was logged after the checkpoint of 40 episodes and is purged on resume); the row landed at seed 0 is still
+    # listed while seed 1 trains
+    from torch.utils.tensorboard import SummaryWriter
+
+    with SummaryWriter(str(runs / "tensorboard" / "flow_blind_seed1")) as tb:
+        for step, success, timeouts in ((20, 0.25, 0.5), (60, 0.9, 0.0)):
+            tb.add_scalar("eval/success_rate", success, step)
+            tb.add_scalar("eval/outcome_timeout", timeouts, step)
+    (runs.parent / "runs.csv").write_text("swimmer,seed,success_rate\nflow_blind,0,0.1\n")
+    said = _recipe(*args).stdout
+    assert ("flow_blind_large_area: landed (seeds 0); wake spinup at t = 12.5 D/U∞; seed 0: finished; "
+            "seed 1: 40 episodes of 100, last evaluated at 20: 25.0 % success, 50.0 % timeouts; seed 2: not started"
+            ) in said, said
     wake.write_bytes(b"")  # the wake file written: the checkpoint no longer matters
     assert "wake ready" in _recipe(*args).stdout
     assert "seed 0: not started" in _recipe(*args, "vorticity_re100").stdout

@@ -206,3 +206,24 @@ def test_a_disabled_progress_bar_gets_no_compile_notice():
     before = _callbacks()
     with compile_notice(bar):
         assert _callbacks() == before
+
+
+def test_scalars_are_read_back_once_per_step_the_resumed_value_winning(tmp_path):
+    """`read_scalars` (figures, `recipes/plot_runs.py`) and `tensorboard_series` (`ablations.py status`) read the
+    event files through one definition: a step logged again after a resume is read once, with its later value."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from navrl.experiment.export import tensorboard_series
+    from navrl.studies.figures import read_scalars
+
+    with SummaryWriter(str(tmp_path / "run")) as tb:
+        for step, value in ((1, 0.1), (2, 0.2), (2, 0.25), (3, 0.3)):  # step 2 twice: logged, then again on resume
+            tb.add_scalar("eval/success_rate", value, step)
+        tb.add_scalar("eval/outcome_timeout", 0.5, 3)
+    steps, values = read_scalars(str(tmp_path / "run"), "eval/success_rate")
+    assert steps.tolist() == [1, 2, 3] and values == pytest.approx([0.1, 0.25, 0.3])
+    series = tensorboard_series(tmp_path / "run", ("eval/success_rate", "eval/outcome_timeout", "eval/none"))
+    assert series["eval/outcome_timeout"] == [(3, pytest.approx(0.5))] and series["eval/none"] == []
+    assert tensorboard_series(tmp_path / "absent", ("eval/success_rate",)) == {"eval/success_rate": []}
+    with pytest.raises(KeyError, match="no scalar 'eval/none'"):
+        read_scalars(str(tmp_path / "run"), "eval/none")

@@ -8,7 +8,9 @@ learner: the payload names its ``algorithm`` and `navrl.policies.build_policy` r
 from __future__ import annotations
 
 import csv
+import logging
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -192,13 +194,26 @@ def run_evaluations(runs_dir: str | Path, name: str) -> list[tuple[int, float]]:
 
 def tensorboard_scalars(log_dir: Path, tag: str) -> list[tuple[int, float]]:
     """(step, value) of one scalar tag in a run's TensorBoard event files, by step (empty if none)."""
-    if not log_dir.exists():
-        return []
+    return tensorboard_series(log_dir, (tag,))[tag]
+
+
+def tensorboard_series(log_dir: Path, tags: Sequence[str]) -> dict[str, list[tuple[int, float]]]:
+    """`tensorboard_scalars` of several tags, the event files read once."""
+    out: dict[str, list[tuple[int, float]]] = {tag: [] for tag in tags}
+    if not Path(log_dir).exists():
+        return out
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(log_dir), size_guidance={"scalars": 0, "images": 1})
-    acc.Reload()
-    if tag not in acc.Tags().get("scalars", []):
-        return []
-    last = {e.step: e.value for e in acc.Scalars(tag)}  # a resumed run rewrites its purged steps: keep the last
-    return sorted(last.items())
+    quiet = logging.getLogger("tensorboard")  # it warns of every resume's purge ("out of order event.step")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        acc.Reload()
+    finally:
+        quiet.setLevel(level)
+    present = set(acc.Tags().get("scalars", []))
+    for tag in tags:
+        if tag in present:  # a resumed run rewrites its purged steps: keep the last value of each step
+            out[tag] = sorted({e.step: e.value for e in acc.Scalars(tag)}.items())
+    return out

@@ -146,11 +146,13 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
     ``wake`` (flow ablations; else None): ``"ready"`` when its file is there, ``"<phase> at t = … D/U∞"`` from the
     solver's checkpoint (``<wake>.ckpt``: the phase it resumes in and the last simulated time), or ``"not
     started"``.  ``runs``: per seed ``"finished"`` (its ``summary.json`` has the budget's episodes), ``"<n>
-    episodes"`` (its last training checkpoint) or ``"not started"``, under ``<results>/ablations/<name>/runs/``.
-    ``landed``: its ``runs.csv`` (the evaluated row) is there."""
+    episodes"`` (its last training checkpoint; with its last periodic evaluation, ``"…, last evaluated at <n>: <s> %
+    success, <t> % timeouts"``, read from its TensorBoard events) or ``"not started"``, under
+    ``<results>/ablations/<name>/runs/``.  ``in_progress``: the seeds with a checkpoint and no summary.  ``landed``:
+    the seeds of its ``runs.csv`` (the evaluated row, maybe of fewer seeds than the ablation's), None without one."""
     import torch
 
-    from navrl.experiment.export import run_record
+    from navrl.experiment.export import run_record, tensorboard_series
 
     from .study import is_finished
 
@@ -167,7 +169,7 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
             wake = f"{state['phase']} at t = {t:.1f} D/U∞"
         else:
             wake = "not started"
-    runs = {}
+    runs, in_progress = {}, []
     for seed in range(ablation.seeds):
         run_dir = folder / "runs" / f"{ablation.swimmer}_seed{seed}"
         budget = int(json.loads((run_dir / "config.json").read_text()).get("episodes", 0)) if (
@@ -177,9 +179,22 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
         elif (run_dir / "checkpoint.pt").exists():
             n = len(run_record(run_dir)["returns"])
             runs[seed] = f"{n:,} episodes" + (f" of {budget:,}" if budget else "")
+            in_progress.append(seed)
+            tags = ("eval/success_rate", "eval/outcome_timeout")
+            series = tensorboard_series(folder / "runs" / "tensorboard" / run_dir.name, tags)
+            done = [(step, v) for step, v in series[tags[0]] if step <= n]  # none logged after the checkpoint
+            if done:
+                step, success = done[-1]
+                timeouts = dict(series[tags[1]]).get(step)
+                runs[seed] += (f", last evaluated at {step:,}: {100 * success:.1f} % success"
+                               + (f", {100 * timeouts:.1f} % timeouts" if timeouts is not None else ""))
         else:
             runs[seed] = "not started"
-    return {"name": ablation.name, "wake": wake, "runs": runs, "landed": (folder / "runs.csv").exists()}
+    landed = None
+    if (folder / "runs.csv").exists():
+        with open(folder / "runs.csv", newline="") as fh:
+            landed = sorted(int(r["seed"]) for r in csv.DictReader(fh))
+    return {"name": ablation.name, "wake": wake, "runs": runs, "in_progress": in_progress, "landed": landed}
 
 
 def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: int = 2500,

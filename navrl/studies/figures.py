@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import textwrap
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -25,6 +26,7 @@ from envs.flow import FlowField
 from envs.navigation import COLLISION, TIMEOUT, NavigationConfig
 from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, draw_flow, plot_trajectories, pyplot
 from navrl.experiment.evaluation import EXIT_SIDES, EvaluationResult
+from navrl.experiment.export import tensorboard_scalars
 from navrl.experiment.figures import plot_heading_field
 from navrl.experiment.monitor import EpisodeRecord
 from navrl.planning import cylinder_of, extract_path
@@ -41,15 +43,14 @@ __all__ = ["fig_ablation_curves", "fig_episode_ends", "fig_evaluation_curves", "
 
 
 def read_scalars(logdir: str, tag: str) -> tuple[np.ndarray, np.ndarray]:
-    """(steps, values) of one scalar tag from a TensorBoard run directory (the event files themselves)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    acc = EventAccumulator(str(logdir), size_guidance={"scalars": 0})
-    acc.Reload()
-    if tag not in acc.Tags()["scalars"]:
-        raise KeyError(f"{logdir} has no scalar {tag!r}; it has {sorted(acc.Tags()['scalars'])}")
-    events = acc.Scalars(tag)
-    return np.array([e.step for e in events]), np.array([e.value for e in events])
+    """(steps, values) of one scalar tag from a TensorBoard run directory
+    (`navrl.experiment.export.tensorboard_scalars`: the event files themselves, a resumed run's purged steps
+    dropped)."""
+    series = tensorboard_scalars(Path(logdir), tag)
+    if not series:
+        raise KeyError(f"{logdir} has no scalar {tag!r} (or no TensorBoard event files)")
+    steps, values = zip(*series, strict=True)
+    return np.array(steps), np.array(values)
 
 
 def plot_learning_curves(runs: dict[str, str], tags: tuple[str, ...] = ("train/success_rate_avg201",
