@@ -19,8 +19,7 @@ the Reynolds family's velocity results and `results/reynolds/middle_rows/`, the 
 policies unchanged on the other wakes) into `results/ablations/wake_share.csv`, `.json` and
 `figures/wake_share.png`, and prints it as Markdown.  `status` says where training ablations stand from their
 files alone (the wake's solver checkpoint, each seed's training checkpoint and its last periodic evaluation), for
-one trained over several sittings: by default every one that has begun and not landed, or landed with fewer seeds
-while the others train.
+one trained over several sittings: by default every one with a seed begun and not in its landed row.
 """
 
 from __future__ import annotations
@@ -158,8 +157,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def print_status(names: list[str], results: Path, wakes: Path) -> int:
-    """Print `ablation_status` for the named ablations, or for every training ablation begun and not landed, or
-    landed with seeds still training (a row landed at 2 seeds whose seeds 2-4 are under way)."""
+    """Print `ablation_status` for the named ablations, or for every training ablation with a seed begun and not in
+    its landed row (a row landed at 2 seeds whose seeds 2-4 train, or have finished and wait to be landed)."""
     unknown = [n for n in names if n not in ABLATIONS]
     if unknown:
         print(f"unknown ablation(s): {', '.join(unknown)} (see: python recipes/ablations.py list)", file=sys.stderr)
@@ -168,8 +167,9 @@ def print_status(names: list[str], results: Path, wakes: Path) -> int:
     shown = 0
     for a in chosen:
         st = ablation_status(a, results, wakes)
-        begun = st["wake"] not in (None, "not started") or any(v != "not started" for v in st["runs"].values())
-        if not names and ((st["landed"] and not st["in_progress"]) or not begun):
+        wake_begun = st["wake"] not in (None, "not started") and not st["landed"]
+        unlanded = [k for k, v in st["runs"].items() if v != "not started" and k not in (st["landed"] or [])]
+        if not names and not (wake_begun or unlanded):  # not begun, or every seed begun is in the landed row
             continue
         runs = "; ".join(f"seed {k}: {v}" for k, v in st["runs"].items())
         landed = st["landed"]
@@ -177,7 +177,7 @@ def print_status(names: list[str], results: Path, wakes: Path) -> int:
               + (f"; wake {st['wake']}" if st["wake"] is not None else "") + f"; {runs}")
         shown += 1
     if not shown:
-        print("no training ablation under way (every one begun has landed, every seed begun has finished)")
+        print("no training ablation under way (every seed begun is in its landed row)")
     return 0
 
 

@@ -308,6 +308,12 @@ def test_status_says_where_an_ablation_trained_over_sittings_stands(tmp_path):
     assert ("flow_blind_large_area: landed (seeds 0); wake spinup at t = 12.5 D/U∞; seed 0: finished; "
             "seed 1: 40 episodes of 100, last evaluated at 20: 25.0 % success, 50.0 % timeouts; seed 2: not started"
             ) in said, said
+    (runs / "flow_blind_seed1" / "summary.json").write_text(json.dumps({"episodes": 100}))
+    assert "flow_blind_large_area: landed (seeds 0); wake spinup at t = 12.5 D/U∞; seed 0: finished; seed 1: " \
+           "finished" in _recipe(*args).stdout, "finished but not landed: still listed"
+    (runs.parent / "runs.csv").write_text("swimmer,seed,success_rate\nflow_blind,0,0.1\nflow_blind,1,0.1\n")
+    assert "flow_blind_large_area" not in _recipe(*args).stdout, "every seed begun landed: left out"
+    (runs.parent / "runs.csv").unlink()
     wake.write_bytes(b"")  # the wake file written: the checkpoint no longer matters
     assert "wake ready" in _recipe(*args).stdout
     assert "seed 0: not started" in _recipe(*args, "vorticity_re100").stdout

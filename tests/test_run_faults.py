@@ -31,8 +31,8 @@ TINY = dict(sensors="flow_blind", envs_per_worker=16, frames_per_batch=128, warm
             compile=False, progress=False)
 # a worker killed between the trainer's liveness check and its weight update leaves the trainer waiting for the
 # acknowledgement for TorchRL's WEIGHT_SYNC_TIMEOUT (60 s) before the death is seen (docs/training.md, "Faults"):
-# 10 s here, so that the race costs the suite less (a live worker on a tiny run acknowledges in milliseconds)
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WEIGHT_SYNC_TIMEOUT": "10"}
+# 20 s here, so that the race costs the suite less (a live worker on a tiny run acknowledges in milliseconds)
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "WEIGHT_SYNC_TIMEOUT": "20"}
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

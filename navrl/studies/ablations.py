@@ -148,7 +148,7 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
     started"``.  ``runs``: per seed ``"finished"`` (its ``summary.json`` has the budget's episodes), ``"<n>
     episodes"`` (its last training checkpoint; with its last periodic evaluation, ``"…, last evaluated at <n>: <s> %
     success, <t> % timeouts"``, read from its TensorBoard events) or ``"not started"``, under
-    ``<results>/ablations/<name>/runs/``.  ``in_progress``: the seeds with a checkpoint and no summary.  ``landed``:
+    ``<results>/ablations/<name>/runs/``.  ``in_progress``: the seeds with a checkpoint, not finished.  ``landed``:
     the seeds of its ``runs.csv`` (the evaluated row, maybe of fewer seeds than the ablation's), None without one."""
     import torch
 
