@@ -60,6 +60,8 @@ def test_smoke_training_accounting_annealing_and_logging(tmp_path):
                 "loss/loss_policy", "loss/loss_value", "loss/loss_kl", "refer/policy_scale", "train/lr"):
         assert math.isfinite(last[key]), key
     assert last["refer/c_max"] == pytest.approx(1 + 4 / (1 + 5e-7 * last["train/gradient_steps"]))
+    assert (last["refer/reward_shift"], last["refer/reward_scale"]) == pytest.approx(
+        (buffer.storage.reward_shift, buffer.storage.reward_scale)) and last["refer/reward_scale"] != 1.0
     beta_csv = tmp_path / "smoke" / "scalars" / "refer" / "beta.csv"
     rows = [line.split(",") for line in beta_csv.read_text().split()]
     assert [int(step) for step, _ in rows] == [100 * (i + 1) for i in range(len(history))]

@@ -90,8 +90,9 @@ def observe_batch(buffer: ReFERReplayBuffer, data: TensorDictBase, frames: int, 
 
 def step_diagnostics(out: Mapping, buffer: ReFERReplayBuffer, lr: float, run: int | None = None) -> dict[str, float]:
     """The scalars of one gradient step, named as every training loop logs them: ``loss/*`` (the three losses),
-    ``refer/*`` (the batch's mean rho, far fraction, KL, value error and sigma; the memory's beta, c_max and far
-    fraction), ``train/lr`` and ``train/gradient_steps``.  ``run``: the run's slice of a stacked step's outputs."""
+    ``refer/*`` (the batch's mean rho, far fraction, KL, value error and sigma; the memory's beta, c_max, far
+    fraction and reward standardisation, rewards entering the targets as ``(r - reward_shift) * reward_scale``),
+    ``train/lr`` and ``train/gradient_steps``.  ``run``: the run's slice of a stacked step's outputs."""
     def pick(value) -> float:
         value = value if run is None else value[run]
         return float(value.detach()) if isinstance(value, torch.Tensor) else float(value)
@@ -100,7 +101,10 @@ def step_diagnostics(out: Mapping, buffer: ReFERReplayBuffer, lr: float, run: in
     scalars.update({f"refer/{k}": pick(out[k]) for k in REFER_KEYS})
     scalars.update({"refer/beta": buffer.beta, "refer/c_max": buffer.c_max,
                     "refer/far_fraction_memory": buffer.far_fraction, "train/lr": float(lr),
-                    "train/gradient_steps": buffer.gradient_steps})
+                    "train/gradient_steps": buffer.gradient_steps,
+                    # what the rewards enter the targets as: (r - reward_shift) * reward_scale
+                    "refer/reward_shift": buffer.storage.reward_shift,
+                    "refer/reward_scale": buffer.storage.reward_scale})
     return scalars
 
 
