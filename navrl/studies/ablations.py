@@ -148,8 +148,8 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
     started"``.  ``runs``: per seed ``"finished"`` (its ``summary.json`` has the budget's episodes), ``"<n>
     episodes"`` (its last training checkpoint; with its last periodic evaluation, ``"…, last evaluated at <n>: <s> %
     success, <t> % timeouts"``, read from its TensorBoard events) or ``"not started"``, under
-    ``<results>/ablations/<name>/runs/``.  ``in_progress``: the seeds with a checkpoint, not finished.  ``landed``:
-    the seeds of its ``runs.csv`` (the evaluated row, maybe of fewer seeds than the ablation's), None without one."""
+    ``<results>/ablations/<name>/runs/``.  ``landed``: the seeds of its ``runs.csv`` (the evaluated row, maybe of
+    fewer seeds than the ablation's), None without one."""
     import torch
 
     from navrl.experiment.export import run_record, tensorboard_series
@@ -169,7 +169,7 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
             wake = f"{state['phase']} at t = {t:.1f} D/U∞"
         else:
             wake = "not started"
-    runs, in_progress = {}, []
+    runs = {}
     for seed in range(ablation.seeds):
         run_dir = folder / "runs" / f"{ablation.swimmer}_seed{seed}"
         budget = int(json.loads((run_dir / "config.json").read_text()).get("episodes", 0)) if (
@@ -179,7 +179,6 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
         elif (run_dir / "checkpoint.pt").exists():
             n = len(run_record(run_dir)["returns"])
             runs[seed] = f"{n:,} episodes" + (f" of {budget:,}" if budget else "")
-            in_progress.append(seed)
             tags = ("eval/success_rate", "eval/outcome_timeout")
             series = tensorboard_series(folder / "runs" / "tensorboard" / run_dir.name, tags)
             done = [(step, v) for step, v in series[tags[0]] if step <= n]  # none logged after the checkpoint
@@ -194,7 +193,7 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
     if (folder / "runs.csv").exists():
         with open(folder / "runs.csv", newline="") as fh:
             landed = sorted(int(r["seed"]) for r in csv.DictReader(fh))
-    return {"name": ablation.name, "wake": wake, "runs": runs, "in_progress": in_progress, "landed": landed}
+    return {"name": ablation.name, "wake": wake, "runs": runs, "landed": landed}
 
 
 def evaluate_ablation(ablation: Ablation, baseline: Path, out: Path, episodes: int = 2500,
