@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import time
 import types
 
 import pytest
@@ -126,6 +127,12 @@ def test_resumed_run_drops_steps_logged_after_the_checkpoint(tmp_path):
         first.log_scalar("x", float(step), step=step)
     first.experiment.flush()
     first.experiment.close()
+    # TensorBoard reads a folder's event files in name order, events.out.tfevents.<second>.<host>.<pid>.<n>: two
+    # writers of one process in one second can sort ".10" before ".9" (seen under pytest-xdist, whose workers have
+    # written many). A resumed run is a later process; here the second writer starts in a later second.
+    start = int(time.time())
+    while int(time.time()) == start:
+        time.sleep(0.05)
     # killed after step 10, last checkpoint at step 6: the resumed run logs 7.. again
     second = ResumableTensorboardLogger("run", log_dir=str(tmp_path), purge_step=7)
     for step in range(7, 13):
