@@ -232,5 +232,7 @@ def test_scalars_are_read_back_once_per_step_the_resumed_value_winning(tmp_path)
     series = tensorboard_series(tmp_path / "run", ("eval/success_rate", "eval/outcome_timeout", "eval/none"))
     assert series["eval/outcome_timeout"] == [(3, pytest.approx(0.5))] and series["eval/none"] == []
     assert tensorboard_series(tmp_path / "absent", ("eval/success_rate",)) == {"eval/success_rate": []}
-    with pytest.raises(KeyError, match="no scalar 'eval/none'"):
+    with pytest.raises(KeyError, match="'eval/none'; its scalars are: eval/outcome_timeout, eval/success_rate"):
         read_scalars(str(tmp_path / "run"), "eval/none")
+    with pytest.raises(KeyError, match="holds no TensorBoard event files"):
+        read_scalars(str(tmp_path / "absent"), "eval/success_rate")

@@ -200,8 +200,27 @@ def tensorboard_scalars(log_dir: Path, tag: str) -> list[tuple[int, float]]:
 def tensorboard_series(log_dir: Path, tags: Sequence[str]) -> dict[str, list[tuple[int, float]]]:
     """`tensorboard_scalars` of several tags, the event files read once."""
     out: dict[str, list[tuple[int, float]]] = {tag: [] for tag in tags}
-    if not Path(log_dir).exists():
+    acc = _accumulator(log_dir)
+    if acc is None:
         return out
+    present = set(acc.Tags().get("scalars", []))
+    for tag in tags:
+        if tag in present:  # a resumed run rewrites its purged steps: keep the last value of each step
+            out[tag] = sorted({e.step: e.value for e in acc.Scalars(tag)}.items())
+    return out
+
+
+def tensorboard_tags(log_dir: Path) -> list[str]:
+    """The scalar tags a run's TensorBoard event files hold, sorted (empty if none): what to offer a user who
+    asked for a tag the run does not have."""
+    acc = _accumulator(log_dir)
+    return sorted(acc.Tags().get("scalars", [])) if acc is not None else []
+
+
+def _accumulator(log_dir: Path):
+    """A loaded `EventAccumulator` of a run's event files (every scalar kept), or None when the folder is absent."""
+    if not Path(log_dir).exists():
+        return None
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(log_dir), size_guidance={"scalars": 0, "images": 1})
@@ -212,8 +231,4 @@ def tensorboard_series(log_dir: Path, tags: Sequence[str]) -> dict[str, list[tup
         acc.Reload()
     finally:
         quiet.setLevel(level)
-    present = set(acc.Tags().get("scalars", []))
-    for tag in tags:
-        if tag in present:  # a resumed run rewrites its purged steps: keep the last value of each step
-            out[tag] = sorted({e.step: e.value for e in acc.Scalars(tag)}.items())
-    return out
+    return acc

@@ -26,7 +26,7 @@ from envs.flow import FlowField
 from envs.navigation import COLLISION, TIMEOUT, NavigationConfig
 from envs.navigation.render import FAILURE_COLOR, SUCCESS_COLOR, draw_flow, plot_trajectories, pyplot
 from navrl.experiment.evaluation import EXIT_SIDES, EvaluationResult
-from navrl.experiment.export import tensorboard_scalars
+from navrl.experiment.export import tensorboard_scalars, tensorboard_tags
 from navrl.experiment.figures import plot_heading_field
 from navrl.experiment.monitor import EpisodeRecord
 from navrl.planning import cylinder_of, extract_path
@@ -48,7 +48,9 @@ def read_scalars(logdir: str, tag: str) -> tuple[np.ndarray, np.ndarray]:
     dropped)."""
     series = tensorboard_scalars(Path(logdir), tag)
     if not series:
-        raise KeyError(f"{logdir} has no scalar {tag!r} (or no TensorBoard event files)")
+        present = tensorboard_tags(Path(logdir))
+        raise KeyError(f"{logdir} has no scalar {tag!r}; " + (f"its scalars are: {', '.join(present)}" if present
+                                                              else "it holds no TensorBoard event files"))
     steps, values = zip(*series, strict=True)
     return np.array(steps), np.array(values)
 
