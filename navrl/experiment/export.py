@@ -200,7 +200,7 @@ def tensorboard_scalars(log_dir: Path, tag: str) -> list[tuple[int, float]]:
 def tensorboard_series(log_dir: Path, tags: Sequence[str]) -> dict[str, list[tuple[int, float]]]:
     """`tensorboard_scalars` of several tags, the event files read once."""
     out: dict[str, list[tuple[int, float]]] = {tag: [] for tag in tags}
-    acc = _accumulator(log_dir)
+    acc = load_event_accumulator(log_dir)
     if acc is None:
         return out
     present = set(acc.Tags().get("scalars", []))
@@ -213,11 +213,11 @@ def tensorboard_series(log_dir: Path, tags: Sequence[str]) -> dict[str, list[tup
 def tensorboard_tags(log_dir: Path) -> list[str]:
     """The scalar tags a run's TensorBoard event files hold, sorted (empty if none): what to offer a user who
     asked for a tag the run does not have."""
-    acc = _accumulator(log_dir)
+    acc = load_event_accumulator(log_dir)
     return sorted(acc.Tags().get("scalars", [])) if acc is not None else []
 
 
-def _accumulator(log_dir: Path):
+def load_event_accumulator(log_dir: Path):  # -> EventAccumulator | None (tensorboard imported lazily)
     """A loaded `EventAccumulator` of a run's event files (every scalar kept), or None when the folder is absent."""
     if not Path(log_dir).exists():
         return None
