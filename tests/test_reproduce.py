@@ -81,6 +81,9 @@ def test_minimal_study_writes_every_output(tmp_path):
     with open(out / "periodic_evaluations.csv") as fh:
         evals = list(csv.DictReader(fh))
     assert {e["run"] for e in evals} == names and all(0 <= float(e["eval_success_rate"]) <= 1 for e in evals)
+    for e in evals:  # and how the others ended: every episode ends one way
+        ends = [float(e[c]) for c in ("eval_success_rate", "eval_exit", "eval_collision", "eval_timeout")]
+        assert min(ends) >= 0 and math.isclose(sum(ends), 1.0, abs_tol=1e-4)
     assert data["study"]["task"]["name"] == "published" and set(data["versus_published"]) == set(data["swimmers"])
     # every figure, as PNG and in TensorBoard
     for name in reproduce.FIGURES:
@@ -109,6 +112,9 @@ def test_a_study_resumes_from_its_committed_outputs_a_few_seeds_at_a_time(tmp_pa
     policy = (out / "policies" / "velocity_seed0.pt").read_bytes()
     run_summary = json.loads((out / "run_summaries" / "velocity_seed0.json").read_text())
     returns = np.load(out / "training_episodes.npz")["velocity_seed0/returns"]
+    with open(out / "periodic_evaluations.csv") as fh:
+        evaluations = list(csv.DictReader(fh))
+    assert evaluations and all(e["eval_timeout"] != "" for e in evaluations)
     shutil.rmtree(out / "runs")  # what a new session finds: the committed outputs only
 
     second = reproduce.main(["--out", str(out), "--swimmers", "velocity", *TINY, "--resume"])
@@ -123,8 +129,36 @@ def test_a_study_resumes_from_its_committed_outputs_a_few_seeds_at_a_time(tmp_pa
     # the same policy on the same common episodes in the same process: the same success
     assert second["runs"][0]["success_rate"] == pytest.approx(first["runs"][0]["success_rate"], abs=1e-6)
     with open(out / "periodic_evaluations.csv") as fh:
-        assert {e["run"] for e in csv.DictReader(fh)} == {"velocity_seed0", "velocity_seed1"}
+        again = list(csv.DictReader(fh))
+    assert {e["run"] for e in again} == {"velocity_seed0", "velocity_seed1"}
+    assert [e for e in again if e["run"] == "velocity_seed0"] == evaluations  # ends included, through the restore
     assert second["swimmers"]["velocity"]["runs"] == 2
+
+
+def test_outputs_committed_with_success_only_restore_and_export_with_blank_ends(tmp_path):
+    """A run committed before periodic_evaluations.csv had its ends columns (success only) restores, and is
+    exported again with its success unchanged and its ends blank (not zeros: nothing was recorded)."""
+    from navrl.experiment.export import export_run_outputs, restore_run_outputs, run_evaluation_table
+
+    old, runs, new = tmp_path / "old", tmp_path / "runs", tmp_path / "new"
+    for folder in ("policies", "run_summaries"):
+        (old / folder).mkdir(parents=True)
+    (old / "policies" / "flow_blind_seed0.pt").write_bytes(b"weights")
+    (old / "run_summaries" / "flow_blind_seed0.json").write_text(json.dumps({"episodes": 3}))
+    np.savez(old / "training_episodes.npz", **{"flow_blind_seed0/returns": np.zeros(3, np.float32),
+                                                "flow_blind_seed0/success": np.zeros(3, np.bool_),
+                                                "flow_blind_seed0/failure": np.ones(3, np.int8)})
+    (old / "periodic_evaluations.csv").write_text("run,training_episode,eval_success_rate\n"
+                                                  "flow_blind_seed0,1,0.25000\nflow_blind_seed0,3,0.50000\n")
+    assert restore_run_outputs(old, runs, "flow_blind_seed0")
+    table = run_evaluation_table(runs, "flow_blind_seed0")
+    assert [step for step, _ in table] == [1, 3] and [v[0] for _, v in table] == [0.25, 0.5]
+    assert all(np.isnan(v[1:]).all() for _, v in table)
+    export_run_outputs(runs, ["flow_blind_seed0"], new)
+    with open(new / "periodic_evaluations.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["training_episode"], r["eval_success_rate"]) for r in rows] == [("1", "0.25000"), ("3", "0.50000")]
+    assert all(r["eval_exit"] == r["eval_collision"] == r["eval_timeout"] == "" for r in rows)
 
 
 def test_a_resumed_study_deals_only_its_unfinished_runs_to_processes(tmp_path):

@@ -18,7 +18,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 
 from envs.flow.wakes import WakeSpec, ensure_wake_file
-from envs.navigation import NavigationConfig, NavigationEnv, task_name, task_numbers, task_preset
+from envs.navigation import FAILURE_NAMES, NavigationConfig, NavigationEnv, task_name, task_numbers, task_preset
 from envs.navigation.flows import check_flow_checksums, flow_checksums, flow_members
 from navrl.policies import build_policy
 
@@ -106,8 +106,11 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
     * ``run_summaries/<run>.json``: each run's summary (episodes, transitions, steps, wall time, evaluation);
     * ``training_episodes.npz``: per run, every training episode's return, success and outcome code (the data of
       figure (a), float32 / bool / int8);
-    * ``periodic_evaluations.csv``: per run, every periodic deterministic evaluation logged to TensorBoard
-      (``eval/success_rate`` at its training episode), for learning curves of the success rate.
+    * ``periodic_evaluations.csv``: per run, every periodic deterministic evaluation logged to TensorBoard at its
+      training episode: ``eval_success_rate`` (``eval/success_rate``) and how the other episodes ended,
+      ``eval_exit``, ``eval_collision``, ``eval_timeout`` (``eval/outcome_<end>``; blank where a run restored
+      from outputs committed before these columns does not have them): learning curves of success and of the
+      ways it fails.
 
     Returns the written paths, relative to `dest`.
     """
@@ -122,15 +125,21 @@ def export_run_outputs(runs_dir: str | Path, run_names: list[str], dest: str | P
         record = run_record(run)
         for key, dtype in (("returns", np.float32), ("success", np.bool_), ("failure", np.int8)):
             arrays[f"{name}/{key}"] = record[key].numpy().astype(dtype)  # EpisodeRecord.state_dict: one tensor
-        rows += [(name, step, value) for step, value in run_evaluations(runs_dir, name)]
+        rows += [(name, step, values) for step, values in run_evaluation_table(runs_dir, name)]
     np.savez_compressed(dest / "training_episodes.npz", **arrays)
     with open(dest / "periodic_evaluations.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["run", "training_episode", "eval_success_rate"])
-        w.writerows((n, s, f"{v:.5f}") for n, s, v in rows)
+        w.writerow(["run", "training_episode", *EVALUATION_COLUMNS])
+        w.writerows((n, s, *("" if np.isnan(v) else f"{v:.5f}" for v in values)) for n, s, values in rows)
     return {"policies": "policies/", "run_summaries": "run_summaries/", "training_episodes": "training_episodes.npz",
             "periodic_evaluations": "periodic_evaluations.csv"}
 
+
+#: how a periodic evaluation's episodes end besides success (`envs.navigation.FAILURE_NAMES`), logged to
+#: TensorBoard as ``eval/outcome_<end>`` and committed as ``eval_<end>``
+EVALUATION_ENDS: tuple[str, ...] = tuple(name for name in FAILURE_NAMES.values() if name != "none")
+#: the columns of ``periodic_evaluations.csv`` after the run and its training episode
+EVALUATION_COLUMNS: tuple[str, ...] = ("eval_success_rate", *(f"eval_{end}" for end in EVALUATION_ENDS))
 
 #: what a run folder restored from a study's committed outputs holds besides ``policy.pt`` and ``summary.json``
 #: (`restore_run_outputs`): its training episodes and periodic evaluations, in place of a checkpoint and
@@ -156,14 +165,15 @@ def restore_run_outputs(dest: str | Path, runs_dir: str | Path, name: str) -> bo
     if evaluations.exists():
         with open(evaluations, newline="") as fh:
             for row in csv.DictReader(fh):
-                if row["run"] == name:
+                if row["run"] == name:  # a column or value missing (committed before it existed): NaN
                     steps.append(int(row["training_episode"]))
-                    values.append(float(row["eval_success_rate"]))
+                    values.append([float(row.get(c) or "nan") for c in EVALUATION_COLUMNS])
+    table = np.asarray(values, np.float64).reshape(len(steps), len(EVALUATION_COLUMNS))
     run.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(policy, run / "policy.pt")
     shutil.copyfile(summary, run / "summary.json")
-    np.savez(run / RESTORED, **arrays, eval_steps=np.asarray(steps, np.int64),
-             eval_values=np.asarray(values, np.float64))
+    np.savez(run / RESTORED, **arrays, eval_steps=np.asarray(steps, np.int64), eval_values=table[:, 0],
+             **{f"eval_{end}": table[:, 1 + k] for k, end in enumerate(EVALUATION_ENDS)})
     return True
 
 
@@ -183,13 +193,26 @@ def run_record(run_dir: str | Path) -> dict[str, torch.Tensor]:
 
 
 def run_evaluations(runs_dir: str | Path, name: str) -> list[tuple[int, float]]:
-    """(training episode, success rate) of a run's periodic evaluations, from its TensorBoard files or, for a
-    restored run, from its restored outputs."""
-    runs_dir = Path(runs_dir)
-    if is_restored(runs_dir / name):
-        with np.load(runs_dir / name / RESTORED) as data:
-            return [(int(s), float(v)) for s, v in zip(data["eval_steps"], data["eval_values"], strict=True)]
-    return tensorboard_scalars(runs_dir / "tensorboard" / name, "eval/success_rate")
+    """(training episode, success rate) of a run's periodic evaluations (`run_evaluation_table`'s first column)."""
+    return [(step, float(values[0])) for step, values in run_evaluation_table(runs_dir, name)]
+
+
+def run_evaluation_table(runs_dir: str | Path, name: str) -> list[tuple[int, np.ndarray]]:
+    """(training episode, `EVALUATION_COLUMNS` values) of each of a run's periodic evaluations, from its
+    TensorBoard files or, for a restored run, from its restored outputs; NaN where an end was not recorded (a
+    restored run committed with success only)."""
+    run = Path(runs_dir) / name
+    if is_restored(run):
+        with np.load(run / RESTORED) as data:
+            steps = data["eval_steps"]
+            columns = [data["eval_values"]] + [data[f"eval_{end}"] if f"eval_{end}" in data.files
+                                               else np.full(len(steps), np.nan) for end in EVALUATION_ENDS]
+        return [(int(s), np.asarray([c[k] for c in columns], np.float64)) for k, s in enumerate(steps)]
+    tags = ["eval/success_rate", *(f"eval/outcome_{end}" for end in EVALUATION_ENDS)]
+    series = {tag: dict(points) for tag, points in tensorboard_series(Path(runs_dir) / "tensorboard" / name,
+                                                                      tags).items()}
+    return [(step, np.asarray([series[tag].get(step, np.nan) for tag in tags], np.float64))
+            for step in sorted(series["eval/success_rate"])]
 
 
 def tensorboard_scalars(log_dir: Path, tag: str) -> list[tuple[int, float]]:
