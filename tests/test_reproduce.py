@@ -74,6 +74,10 @@ def test_minimal_study_writes_every_output(tmp_path):
     names = {r["run"] for r in data["runs"]}
     assert {f.stem for f in (out / "policies").glob("*.pt")} == names
     assert {f.stem for f in (out / "run_summaries").glob("*.json")} == names
+    for f in (out / "run_summaries").glob("*.json"):  # the end state of each run's memory, as last logged
+        last = json.loads(f.read_text())["last_diagnostics"]
+        assert last["refer/reward_scale"] > 0 and math.isfinite(last["refer/reward_shift"]), f.name
+        assert last["train/gradient_steps"] == json.loads(f.read_text())["gradient_steps"]
     episodes = np.load(out / "training_episodes.npz")
     for r in data["runs"]:
         assert episodes[f"{r['run']}/returns"].shape == (r["training_episodes"],)

@@ -179,7 +179,10 @@ def _finish(m: _Member, group: LearnerGroup, phases: dict[str, float]) -> None:
     collector, m.collector = m.collector, None
     extras = {"collector_restarts": getattr(collector, "restarts", 0),
               "collector_failures": list(getattr(collector, "failures", [])),
-              "skipped_steps": m.learner.skipped_steps}
+              "skipped_steps": m.learner.skipped_steps,
+              # the last gradient step's scalars as logged (V-RACER's: the memory's reward standardisation, c_max,
+              # far fraction, beta), so that a run's end state is read from its committed summary, not its checkpoint
+              "last_diagnostics": m.learner.diagnostics()}
     collector.shutdown()
     group.freeze(m.index)
     learner = m.learner
