@@ -313,6 +313,19 @@ def test_status_says_where_an_ablation_trained_over_sittings_stands(tmp_path):
            "finished" in _recipe(*args).stdout, "finished but not landed: still listed"
     (runs.parent / "runs.csv").write_text("swimmer,seed,success_rate\nflow_blind,0,0.1\nflow_blind,1,0.1\n")
     assert "flow_blind_large_area" not in _recipe(*args).stdout, "every seed begun landed: left out"
+    # a later sitting on a new machine: seed 0's folder gone (landed), seed 1 restored from the committed outputs by
+    # a resumed study, seed 2 training
+    import shutil
+
+    from navrl.experiment.export import RESTORED
+
+    shutil.rmtree(runs / "flow_blind_seed0")
+    (runs / "flow_blind_seed1" / RESTORED).write_bytes(b"")
+    (runs / "flow_blind_seed2").mkdir()
+    save_checkpoint(runs / "flow_blind_seed2" / "checkpoint.pt", {"record": {"returns": torch.zeros(7)}},
+                    kind="training")
+    assert ("flow_blind_large_area: landed (seeds 0, 1); wake spinup at t = 12.5 D/U∞; seed 0: landed; "
+            "seed 1: finished (restored from its committed outputs); seed 2: 7 episodes") in _recipe(*args).stdout
     (runs.parent / "runs.csv").unlink()
     wake.write_bytes(b"")  # the wake file written: the checkpoint no longer matters
     assert "wake ready" in _recipe(*args).stdout

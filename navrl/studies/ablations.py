@@ -148,11 +148,14 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
     started"``.  ``runs``: per seed ``"finished"`` (its ``summary.json`` has the budget's episodes), ``"<n>
     episodes"`` (its last training checkpoint; with its last periodic evaluation, ``"…, last evaluated at <n>: <s> %
     success, <t> % timeouts"``, read from its TensorBoard events) or ``"not started"``, under
-    ``<results>/ablations/<name>/runs/``.  ``landed``: the seeds of its ``runs.csv`` (the evaluated row, maybe of
-    fewer seeds than the ablation's), None without one."""
+    ``<results>/ablations/<name>/runs/``; ``"finished (restored from its committed outputs)"`` for a run a resumed
+    study rebuilt from the row's committed files (`navrl.experiment.export.restore_run_outputs`), and ``"landed"``
+    for a seed of the landed row with no run folder here (trained in an earlier sitting or on another machine).
+    ``landed``: the seeds of its ``runs.csv`` (the evaluated row, maybe of fewer seeds than the ablation's), None
+    without one."""
     import torch
 
-    from navrl.experiment.export import run_record, tensorboard_series
+    from navrl.experiment.export import is_restored, run_record, tensorboard_series
 
     from .study import is_finished
 
@@ -169,12 +172,18 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
             wake = f"{state['phase']} at t = {t:.1f} D/U∞"
         else:
             wake = "not started"
+    landed = None
+    if (folder / "runs.csv").exists():
+        with open(folder / "runs.csv", newline="") as fh:
+            landed = sorted(int(r["seed"]) for r in csv.DictReader(fh))
     runs = {}
     for seed in range(ablation.seeds):
         run_dir = folder / "runs" / f"{ablation.swimmer}_seed{seed}"
         budget = int(json.loads((run_dir / "config.json").read_text()).get("episodes", 0)) if (
             run_dir / "config.json").exists() else None
-        if budget is not None and is_finished(run_dir, budget):
+        if is_restored(run_dir):
+            runs[seed] = "finished (restored from its committed outputs)"
+        elif budget is not None and is_finished(run_dir, budget):
             runs[seed] = "finished"
         elif (run_dir / "checkpoint.pt").exists():
             n = len(run_record(run_dir)["returns"])
@@ -188,11 +197,7 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
                 runs[seed] += (f", last evaluated at {step:,}: {100 * success:.1f} % success"
                                + (f", {100 * timeouts:.1f} % timeouts" if timeouts is not None else ""))
         else:
-            runs[seed] = "not started"
-    landed = None
-    if (folder / "runs.csv").exists():
-        with open(folder / "runs.csv", newline="") as fh:
-            landed = sorted(int(r["seed"]) for r in csv.DictReader(fh))
+            runs[seed] = "landed" if seed in (landed or []) else "not started"
     return {"name": ablation.name, "wake": wake, "runs": runs, "landed": landed}
 
 
