@@ -155,7 +155,7 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
     without one."""
     import torch
 
-    from navrl.experiment.export import is_restored, run_record, tensorboard_series
+    from navrl.experiment.export import EVALUATION_COLUMNS, is_restored, run_evaluation_table, run_record
 
     from .study import is_finished
 
@@ -188,14 +188,13 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
         elif (run_dir / "checkpoint.pt").exists():
             n = len(run_record(run_dir)["returns"])
             runs[seed] = f"{n:,} episodes" + (f" of {budget:,}" if budget else "")
-            tags = ("eval/success_rate", "eval/outcome_timeout")
-            series = tensorboard_series(folder / "runs" / "tensorboard" / run_dir.name, tags)
-            done = [(step, v) for step, v in series[tags[0]] if step <= n]  # none logged after the checkpoint
+            # none logged after the checkpoint counts (a resume purges it)
+            done = [(step, v) for step, v in run_evaluation_table(folder / "runs", run_dir.name) if step <= n]
             if done:
-                step, success = done[-1]
-                timeouts = dict(series[tags[1]]).get(step)
+                step, values = done[-1]
+                success, timeouts = values[0], values[EVALUATION_COLUMNS.index("eval_timeout")]
                 runs[seed] += (f", last evaluated at {step:,}: {100 * success:.1f} % success"
-                               + (f", {100 * timeouts:.1f} % timeouts" if timeouts is not None else ""))
+                               + (f", {100 * timeouts:.1f} % timeouts" if not math.isnan(timeouts) else ""))
         else:
             runs[seed] = "landed" if seed in (landed or []) else "not started"
     return {"name": ablation.name, "wake": wake, "runs": runs, "landed": landed}
