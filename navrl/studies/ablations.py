@@ -192,7 +192,7 @@ def ablation_status(ablation: Ablation, results: Path, data_dir: Path | None = N
             done = [(step, v) for step, v in run_evaluation_table(folder / "runs", run_dir.name) if step <= n]
             if done:
                 step, values = done[-1]
-                success, timeouts = values[0], values[EVALUATION_COLUMNS.index("eval_timeout")]
+                success, timeouts = (values[EVALUATION_COLUMNS.index(c)] for c in ("eval_success_rate", "eval_timeout"))
                 runs[seed] += (f", last evaluated at {step:,}: {100 * success:.1f} % success"
                                + (f", {100 * timeouts:.1f} % timeouts" if not math.isnan(timeouts) else ""))
         else:
