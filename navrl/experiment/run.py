@@ -288,6 +288,7 @@ class Run:
             "seed": cfg.seed,
             "episodes": self.record.count, "frames": frames, "gradient_steps": gradient_steps,
             "wall_seconds_this_session": wall, "wall_seconds": self.wall_before + wall, "stopped_by": self.stopped_by,
+            # the rates are this session's (a resumed run's last sitting); wall_seconds is the whole run's
             "frames_per_second": (frames - frames0) / wall,
             "gradient_steps_per_second": (gradient_steps - steps0) / wall, "resumes": self.resumes,
             "backend": cfg.backend, **extra, "evaluation": res.summary(),
