@@ -43,6 +43,7 @@ import torch.nn.functional as F
 
 from navrl.experiment.config import VRACERConfig, task_of
 from navrl.experiment.factories import make_collector, make_learner
+from navrl.experiment.provenance import provenance
 from navrl.experiment.schedule import plan_processes, train_in_processes
 from navrl.experiment.single_run import train
 from navrl.experiment.stacked_runs import StackedVRACERGroup, train_many
@@ -51,6 +52,17 @@ from navrl.vracer.learner import VRACERTrainer
 from navrl.vracer.loss import vracer_core
 from navrl.vracer.refer import vracer_terms
 from navrl.vracer.stacked_adam import StackedAdam
+
+
+def cpu_model() -> str | None:
+    """The CPU's model name (Linux: /proc/cpuinfo), None where it is not to be had."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
 
 
 def base_config(args, **overrides) -> VRACERConfig:
@@ -176,7 +188,7 @@ def bench_learner_processes(args, tmp: Path, k: int, sequential: float) -> dict:
 
 # ------------------------------------------------------------------------------------------------ 3. variants
 def baddbmm_core(batched_net, params, buffers, observation, action, behavior_loc, behavior_scale, retrace_target,
-                 beta, c_max, kl_direction):
+                 beta, c_max, kl_direction, penalty="paper"):
     """The stacked core with the MLP written as `baddbmm` layers (the alternative to `vmap`; same math)."""
     x = (observation - buffers["normalizer.loc"].unsqueeze(1)) / buffers["normalizer.scale"].unsqueeze(1)
     layers = sorted({name.rsplit(".", 1)[0] for name in params if name.startswith("trunk.")}, key=lambda s: int(
@@ -188,7 +200,7 @@ def baddbmm_core(batched_net, params, buffers, observation, action, behavior_loc
     a = action.shape[-1]
     loc, scale, value = out[..., :a], F.softplus(out[..., a : 2 * a]), out[..., 2 * a :].squeeze(-1)
     t = vracer_terms(value, loc, scale, action, behavior_loc, behavior_scale, retrace_target, beta, c_max,
-                     kl_direction)
+                     kl_direction, penalty)
     return (t["policy"].mean(-1), t["value"].mean(-1), t["kl"].mean(-1), t["importance_weight"], value.detach(),
             t["importance_weight"].mean(-1), 1.0 - t["near"].mean(-1), t["divergence"].mean(-1),
             t["error"].square().mean(-1), scale.detach().flatten(1).mean(-1))
@@ -296,7 +308,9 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(args.threads)
     tmp = Path(tempfile.mkdtemp(prefix="bench_multirun_"))
     started = time.perf_counter()
-    results = {"machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+    results = {"provenance": provenance(),  # the command, the commit, whether the tree was clean
+               "machine": {"cpu": platform.processor() or platform.machine(), "cpu_model": cpu_model(),
+                           "aten_cpu_capability": torch.backends.cpu.get_cpu_capability(), "cores": os.cpu_count(),
                            "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
                            "load_average_at_start": os.getloadavg()},
                "defaults": {k: v for k, v in dataclasses.asdict(VRACERConfig()).items()
@@ -318,7 +332,8 @@ def main(argv: list[str] | None = None) -> dict:
 
 def report(res: dict) -> None:
     m = res["machine"]
-    print(f"torch {m['torch']}, {m['cores']} cores, {m['torch_threads']} torch thread(s); load average "
+    print(f"{m['cpu_model'] or m['cpu']} (ATen {m['aten_cpu_capability']}), torch {m['torch']}, {m['cores']} cores, "
+          f"{m['torch_threads']} torch thread(s); load average "
           f"{m['load_average_at_start'][0]:.1f} at start, {m['load_average_at_end'][0]:.1f} at end")
     lr = res["learner"]
     s = lr["single_steps_per_s"]

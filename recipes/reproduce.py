@@ -132,6 +132,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--processes", type=int, default=min(2, os.cpu_count() or 1),
                    help="local backend: training processes side by side, one torch thread each (default: one per "
                         "core, at most 2)")
+    p.add_argument("--max-stack", type=int, default=None, metavar="K",
+                   help="local backend: at most K runs a stack (default: no limit; 1: each run alone, one after "
+                        "another in its process, with the single run's fused step: faster where "
+                        "benchmarks/bench_multirun.py gives stacks a ratio below 1, as on a Zen 3 EPYC)")
     p.add_argument("--ray-address", default=None, help="Ray cluster for --backend ray (default: a local Ray)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: the two cores are shared)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -153,6 +157,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--seeds, --episodes, --eval-episodes and --naive-episodes must be positive")
     if args.processes < 1:
         p.error("--processes must be at least 1")
+    if args.max_stack is not None and args.max_stack < 1:
+        p.error("--max-stack must be at least 1 (1: each run alone)")
     return args
 
 
@@ -175,7 +181,7 @@ def main(argv: list[str] | None = None) -> dict:
           f"runs of {args.episodes:,} episodes", flush=True)
     try:
         train_walls = train_study(runs_to_train(configs, runs_dir), args.backend, args.ray_address,
-                                  processes=args.processes)
+                                  processes=args.processes, max_stack=args.max_stack)
     except (ImportError, RuntimeError) as err:  # Ray missing (the message names the extra), or runs that failed
         raise SystemExit(f"error: {err}") from err
     t_train = time.perf_counter()

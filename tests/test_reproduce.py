@@ -190,6 +190,20 @@ def test_a_resumed_study_deals_only_its_unfinished_runs_to_processes(tmp_path):
     assert sorted(len(p.stacks[0]) for p in plans) == [1, 1]
 
 
+def test_max_stack_reaches_the_plan(monkeypatch):
+    """`--max-stack 1` (train_study's max_stack) deals each run alone, one after another in its process."""
+    from navrl.experiment.config import VRACERConfig
+
+    dealt = []
+    monkeypatch.setattr(study, "train_in_processes", lambda plans: dealt.append(plans) or [])
+    configs = {"vorticity": [VRACERConfig(sensors="vorticity", seed=k, episodes=1000) for k in range(5)]}
+    study.train_study(configs, "local", None, processes=2)
+    study.train_study(configs, "local", None, processes=2, max_stack=1)
+    stacked, alone = dealt
+    assert sorted(len(st) for p in stacked for st in p.stacks) == [2, 3]
+    assert sorted(len(p.stacks) for p in alone) == [2, 3] and all(len(st) == 1 for p in alone for st in p.stacks)
+
+
 def test_convection_speed_of_a_travelling_street():
     """A synthetic street travelling at 0.85 U∞ (wavelength 0.85 T) is measured at 0.85 by both methods."""
     period, speed = 4.47, 0.85
@@ -235,3 +249,6 @@ def test_options():
     with pytest.raises(SystemExit):
         reproduce.parse_args(["--processes", "0"])
     assert reproduce.parse_args(["--processes", "1"]).processes == 1
+    with pytest.raises(SystemExit):
+        reproduce.parse_args(["--max-stack", "0"])
+    assert reproduce.parse_args(["--max-stack", "1"]).max_stack == 1 and reproduce.parse_args([]).max_stack is None

@@ -53,9 +53,32 @@ def test_two_processes_balance_the_estimated_cost():
     assert estimated_steps(runs[0]) == pytest.approx(20_000 * 51.0 / 2.0)
 
 
+def test_max_stack_splits_each_process_into_consecutive_stacks():
+    runs = study()  # 3 swimmers x 5 seeds
+    for processes in (1, 2):
+        unlimited = plan_processes(runs, processes)
+        for k in (1, 2):
+            plans = plan_processes(runs, processes, max_stack=k)
+            placed = [c for plan in plans for stack in plan.stacks for c in stack]
+            assert sorted(placed, key=runs.index) == runs and len(placed) == len(runs)
+            assert max(len(st) for plan in plans for st in plan.stacks) == k
+            for plan in plans:
+                for stack in plan.stacks:
+                    assert len({observation_dim(c.sensors) for c in stack}) == 1
+                    assert [runs.index(c) for c in stack] == sorted(runs.index(c) for c in stack)
+        assert plan_processes(runs, processes, max_stack=len(runs)) == unlimited
+    alone = plan_processes(runs, 2, max_stack=1)
+    assert all(len(st) == 1 for plan in alone for st in plan.stacks)
+    costs = [p.estimated_seconds for p in alone]  # still balanced, each run costing a + b
+    assert max(costs) - min(costs) < 0.15 * max(costs)
+    assert sum(costs) == pytest.approx(sum(stack_cost([c]) for c in runs))
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="at least 1"):
         plan_processes(study(1), 0)
+    with pytest.raises(ValueError, match="max_stack must be at least 1"):
+        plan_processes(study(1), 1, max_stack=0)
     assert plan_processes([], 2) == []
 
 

@@ -13,6 +13,12 @@ are ``episodes × transitions per episode / F``, with the transitions per episod
 measured single runs (`TRANSITIONS_PER_EPISODE`).  `plan_processes` tries every way of dealing each sensor set's
 runs to the processes (runs of one observation size that land in one process form one stack) and keeps the plan
 whose slowest process is fastest; ties go to the plan with fewer stacks.
+
+Whether stacking pays depends on the machine.  A stack of one trains with the single run's fused step, which on
+some CPUs outruns a stack's per-run share: on a 2-core Zen 3 EPYC (AVX2) a stack of 2, 3 or 5 made 0.66, 0.74 and
+0.79 times the gradient steps of the same runs one after another, each alone (`bench_multirun.py --ks 1 2 3 5`;
+docs/benchmarks.md).  There ``max_stack=1`` (`reproduce.py --max-stack 1`) trains each process's runs one after
+another instead, each alone; the plan balances the processes the same way.
 """
 
 from __future__ import annotations
@@ -82,12 +88,23 @@ def _compositions(n: int, parts: int):
         yield tuple(bounds[i + 1] - bounds[i] for i in range(parts))
 
 
-def plan_processes(configs: Sequence[VRACERConfig], processes: int, max_plans: int = 200_000) -> list[ProcessPlan]:
+def _chunks(runs: list[VRACERConfig], size: int | None) -> list[list[VRACERConfig]]:
+    """`runs` in consecutive stacks of at most `size` (None: one stack)."""
+    size = size or len(runs)
+    return [runs[i:i + size] for i in range(0, len(runs), size)]
+
+
+def plan_processes(configs: Sequence[VRACERConfig], processes: int, max_plans: int = 200_000,
+                   max_stack: int | None = None) -> list[ProcessPlan]:
     """Deal the runs to `processes` processes (see the module docstring); returns one `ProcessPlan` per process
-    that has work, slowest first.  Runs keep their order inside a stack."""
+    that has work, slowest first.  Runs keep their order inside a stack.  `max_stack`: at most this many runs a
+    stack, a process's runs of one observation size split into consecutive stacks (None: no limit; 1: every run
+    alone, with the single run's fused step)."""
     configs = list(configs)
     if processes < 1:
         raise ValueError(f"processes must be at least 1, got {processes}")
+    if max_stack is not None and max_stack < 1:
+        raise ValueError(f"max_stack must be at least 1 (1: every run alone) or None (no limit), got {max_stack}")
     if not configs:
         return []
     kinds = list(dict.fromkeys(c.sensors for c in configs))
@@ -103,13 +120,14 @@ def plan_processes(configs: Sequence[VRACERConfig], processes: int, max_plans: i
             for p, n in enumerate(counts):
                 for _ in range(n):
                     groups[p].setdefault(observation_dim(s), []).append(next(runs))
-        costs = [sum(stack_cost(st) for st in g.values()) for g in groups]
-        key = (round(max(costs), 6), sum(len(g) for g in groups), round(sum(costs), 6))
+        stacks = [[part for st in g.values() for part in _chunks(st, max_stack)] for g in groups]
+        costs = [sum(stack_cost(st) for st in g) for g in stacks]
+        key = (round(max(costs), 6), sum(len(g) for g in stacks), round(sum(costs), 6))
         if best_key is None or key < best_key:
-            best, best_key = (groups, costs), key
-    groups, costs = best
-    plans = [ProcessPlan([sorted(st, key=configs.index) for st in g.values()], cost)
-             for g, cost in zip(groups, costs, strict=True) if g]
+            best, best_key = (stacks, costs), key
+    stacks, costs = best
+    plans = [ProcessPlan([sorted(st, key=configs.index) for st in g], cost)
+             for g, cost in zip(stacks, costs, strict=True) if g]
     return sorted(plans, key=lambda p: -p.estimated_seconds)
 
 

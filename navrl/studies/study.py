@@ -128,9 +128,10 @@ def runs_to_train(configs: dict[str, list[VRACERConfig]], runs_dir: Path) -> dic
 
 
 def train_study(configs: dict[str, list[VRACERConfig]], backend: str, ray_address: str | None,
-                processes: int = 1) -> dict:
+                processes: int = 1, max_stack: int | None = None) -> dict:
     """Train every run; returns where the training time went: per process its plan, estimate, stacks' wall times
-    and its own wall time (the whole Ray sweep for `ray`).
+    and its own wall time (the whole Ray sweep for `ray`).  `max_stack`: at most this many runs a stack (1: each
+    run alone, one after another in its process; `navrl.experiment.schedule`).
 
     Raises `ImportError` (naming the extra to install) for ``ray`` without Ray, and `RuntimeError` naming the runs
     that failed (the others' checkpoints let ``--resume`` continue)."""
@@ -141,7 +142,7 @@ def train_study(configs: dict[str, list[VRACERConfig]], backend: str, ray_addres
         t = time.perf_counter()
         run_on_ray(runs, address=ray_address)  # one train() per Ray task, 1 + workers (= 1) Ray CPUs each
         return {"ray": {"wall_seconds": time.perf_counter() - t}}
-    plans = plan_processes(runs, processes)
+    plans = plan_processes(runs, processes, max_stack=max_stack)
     for i, plan in enumerate(plans):
         print(f"process {i}: {plan.describe()}", flush=True)
     return {"processes": train_in_processes(plans)}
@@ -264,7 +265,8 @@ def summarize(args: argparse.Namespace, origin: dict, configs: dict[str, list[VR
         "study": {"swimmers": list(configs), "seeds": [c.seed for c in first],
                   "training_episodes": args.episodes, "evaluation_episodes_per_run": args.eval_episodes,
                   "naive_episodes": args.naive_episodes, "evaluation_seed": EVAL_SEED, "quick": args.quick,
-                  "backend": args.backend, "processes": args.processes, "task": task_record(task),
+                  "backend": args.backend, "processes": args.processes,
+                  "max_stack": getattr(args, "max_stack", None), "task": task_record(task),
                   "overrides": {k: (list(v) if isinstance(v, tuple) else v) for k, v in args.overrides.items()},
                   "config": dataclasses.asdict(first[0]), "command": origin["argv"],
                   "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
