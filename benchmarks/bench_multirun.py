@@ -41,7 +41,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from navrl.experiment.config import VRACERConfig, task_of
+from navrl.experiment.config import VRACERConfig, smarties_2020, task_of
 from navrl.experiment.factories import make_collector, make_learner
 from navrl.experiment.provenance import provenance
 from navrl.experiment.schedule import plan_processes, train_in_processes
@@ -65,8 +65,14 @@ def cpu_model() -> str | None:
     return None
 
 
+def default_config(args) -> VRACERConfig:
+    """`VRACERConfig()`, or with `--smarties-2020` smarties' 2020 defaults for `--sensors` (N = N_min from them)."""
+    preset = smarties_2020(args.sensors) if args.smarties_2020 else {}
+    return dataclasses.replace(VRACERConfig(), sensors=args.sensors, **preset)
+
+
 def base_config(args, **overrides) -> VRACERConfig:
-    return dataclasses.replace(VRACERConfig(), sensors=args.sensors, workers=0, progress=False, eval_every=10**9,
+    return dataclasses.replace(default_config(args), workers=0, progress=False, eval_every=10**9,
                                checkpoint_every=10**9, **overrides)
 
 
@@ -291,6 +297,8 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--ks", type=int, nargs="+", default=[1, 2, 5, 15], help="numbers of stacked runs")
     p.add_argument("--sensors", default="velocity")
+    p.add_argument("--smarties-2020", action="store_true",
+                   help="every run under smarties' 2020 V-RACER defaults (navrl.experiment.config.smarties_2020)")
     p.add_argument("--steps", type=int, default=100, help="timed gradient steps per round (learner)")
     p.add_argument("--warmup-steps", type=int, default=10, help="untimed steps before each round (compiles)")
     p.add_argument("--rounds", type=int, default=3)
@@ -313,7 +321,8 @@ def main(argv: list[str] | None = None) -> dict:
                            "aten_cpu_capability": torch.backends.cpu.get_cpu_capability(), "cores": os.cpu_count(),
                            "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
                            "load_average_at_start": os.getloadavg()},
-               "defaults": {k: v for k, v in dataclasses.asdict(VRACERConfig()).items()
+               "smarties_2020": args.smarties_2020,
+               "defaults": {k: v for k, v in dataclasses.asdict(default_config(args)).items()
                             if k in ("batch_size", "memory_size", "warmup_frames", "hidden", "activation", "compile",
                                      "envs_per_worker", "frames_per_batch")}}
     try:
