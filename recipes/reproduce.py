@@ -11,11 +11,13 @@
     python recipes/reproduce.py --letter-vracer --out runs/paper  # the letter's V-RACER values (lr, N, N_min, F)
     python recipes/reproduce.py --smarties-2020 --out runs/smarties  # smarties' 2020 defaults
     python recipes/reproduce.py --backend ray --ray-address auto  # one `train` per Ray task (navrl.studies.ray_sweep)
+    python recipes/reproduce.py --max-stack 1                     # each process's runs one after another, each alone
 
 Training: the runs train in stacks with stacked parameters (`navrl.experiment.stacked_runs`, equal to separate
 `train(cfg)` runs up to floating-point noise), in `--processes` processes side by side (default: one per core, one
 torch thread each), the runs dealt to processes and stacks so that the slowest process finishes first
-(`navrl.experiment.schedule`); every hyper-parameter is `VRACERConfig()`'s default at run time, `--set
+(`navrl.experiment.schedule`; `--max-stack K` caps a stack at K runs: on CPUs where the single run's fused step
+outruns a stack's share of it, `benchmarks/bench_multirun.py` shows it, `--max-stack 1` is faster for long runs); every hyper-parameter is `VRACERConfig()`'s default at run time, `--set
 NAME=VALUE` overrides any of them, and `--task` picks the task preset (letter: success within D/12; published:
 D/6).  Evaluation: each run on `--eval-episodes` (2,500) deterministic episodes with the common evaluation seed,
 the naive policy on `--naive-episodes` (12,500).
