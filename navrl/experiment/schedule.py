@@ -17,8 +17,8 @@ whose slowest process is fastest; ties go to the plan with fewer stacks.
 Whether stacking pays depends on the machine.  A stack of one trains with the single run's fused step, which on
 some CPUs outruns a stack's per-run share: on a 2-core Zen 3 EPYC (AVX2) a stack of 2, 3 or 5 made 0.58, 0.68 and
 0.81 times the gradient steps of the same runs one after another, each alone (`bench_multirun.py --ks 1 2 3 5`;
-docs/benchmarks.md, results/benchmarks/stacking_zen3/).  There ``max_stack=1`` (`reproduce.py --max-stack 1`) trains each process's runs one after
-another instead, each alone; the plan balances the processes the same way.
+docs/benchmarks.md, results/benchmarks/stacking_zen3/).  There ``max_stack=1`` (`reproduce.py --max-stack 1`)
+trains each process's runs one after another instead, each alone; the plan balances the processes the same way.
 """
 
 from __future__ import annotations
