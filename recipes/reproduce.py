@@ -17,10 +17,11 @@ Training: the runs train in stacks with stacked parameters (`navrl.experiment.st
 `train(cfg)` runs up to floating-point noise), in `--processes` processes side by side (default: one per core, one
 torch thread each), the runs dealt to processes and stacks so that the slowest process finishes first
 (`navrl.experiment.schedule`; `--max-stack K` caps a stack at K runs: on CPUs where the single run's fused step
-outruns a stack's share of it, `benchmarks/bench_multirun.py` shows it, `--max-stack 1` is faster for long
-runs); every hyper-parameter is `VRACERConfig()`'s default at run time, `--set NAME=VALUE` overrides any of them,
-and `--task` picks the task preset (letter: success within D/12; published: D/6).  Evaluation: each run on `--eval-episodes` (2,500) deterministic episodes with the common evaluation seed,
-the naive policy on `--naive-episodes` (12,500).
+outruns a stack's share of it, `benchmarks/bench_multirun.py` shows it, `--max-stack 1` is faster for long runs);
+every hyper-parameter is `VRACERConfig()`'s default at run time, `--set NAME=VALUE` overrides any of them, and
+`--task` picks the task preset (letter: success within D/12; published: D/6).  Evaluation: each run on
+`--eval-episodes` (2,500) deterministic episodes with the common evaluation seed, the naive policy on
+`--naive-episodes` (12,500).
 
 Writes under `--out` (default `runs/study_<task>/`, git-ignored: a study never overwrites the committed
 `results/` unless told to, e.g. `--out results/study_published`): `summary.json` (everything, machine-readable,
