@@ -158,16 +158,21 @@ def bench_learner(args, tmp: Path) -> dict:
 
 
 def _time_share(args, configs: list[VRACERConfig], barrier, results) -> None:
-    """In a spawned process: warm one stack of `configs`, wait for the other processes, time its steps."""
+    """In a spawned process: warm one stack of `configs`, wait for the other processes, time its steps.  A share
+    of one run trains as `train_many` trains a stack of one: alone, with the single run's (fused) step."""
     torch.set_num_threads(args.threads)
-    st = stacked_learner(configs)
-    everyone = list(range(len(configs)))
+    if len(configs) == 1:
+        trainer = single_learner(configs[0])
+        step, close = trainer.step, (lambda: None)
+    else:
+        st = stacked_learner(configs)
+        everyone = list(range(len(configs)))
+        step, close = (lambda: st.learner.step(everyone)), st.close
     for _ in range(args.warmup_steps + 20):
-        st.learner.step(everyone)
+        step()
     barrier.wait()
-    best = min(time_calls(lambda: st.learner.step(everyone), args.steps, args.warmup_steps)
-               for _ in range(args.rounds))
-    st.close()
+    best = min(time_calls(step, args.steps, args.warmup_steps) for _ in range(args.rounds))
+    close()
     results.put(len(configs) / best)
 
 
