@@ -247,13 +247,11 @@ def test_the_wake_share_says_when_nothing_is_there_yet(tmp_path):
 def test_a_flow_ablation_generates_its_wake_with_the_threads_asked_for(monkeypatch):
     """`run NAME --wake-threads N` hands N to the wake's solver, then runs the ablation's reproduce.py command with
     the arguments after `--`; N < 1 is refused before anything runs."""
-    import importlib.util
+    from script_modules import load_script  # tests/ is on sys.path (pytest prepends it)
 
     from navrl.studies.ablations import Ablation
 
-    spec = importlib.util.spec_from_file_location("ablations_recipe", ROOT / "recipes" / "ablations.py")
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
+    recipe = load_script("recipes/ablations.py", "ablations_recipe")
     calls = []
     monkeypatch.setattr(Ablation, "flow_path", lambda self, data_dir, generate=False, threads=1:
                         calls.append(("wake", self.name, generate, threads)) or Path("w.h5"))

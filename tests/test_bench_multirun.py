@@ -4,27 +4,17 @@ arithmetic as the step it is compared with (no timing is asserted)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
+from script_modules import load_script  # tests/ is on sys.path (pytest prepends it)
 
 from navrl.vracer.loss import CORE_KEYS, vracer_core
 from navrl.vracer.networks import ActorCriticNet
 from navrl.vracer.refer import PENALTIES
 from navrl.vracer.stacked_net import StackedActorCritic
 
-ROOT = Path(__file__).resolve().parents[1]
 B = 64
 LOSS_RTOL = B * torch.finfo(torch.float32).eps  # other GEMM kernels, other summation orders (docs/testing.md)
-
-
-def _bench():
-    spec = importlib.util.spec_from_file_location("bench_multirun", ROOT / "benchmarks" / "bench_multirun.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.mark.parametrize("penalty", PENALTIES)
@@ -40,7 +30,8 @@ def test_the_baddbmm_variant_is_the_vmapped_core(penalty, kl_direction):
     inputs = (torch.randn(K, B, d), torch.randn(K, B, 1), 0.1 * torch.randn(K, B, 1), torch.rand(K, B, 1) + 0.2,
               torch.randn(K, B), 0.05 + 0.9 * torch.rand(K, 1), 1 + 4 * torch.rand(K, 1))
     ours = vracer_core(stack.functional, params, buffers, *inputs, kl_direction, penalty)
-    theirs = _bench().baddbmm_core(stack.functional, params, buffers, *inputs, kl_direction, penalty)
+    bench = load_script("benchmarks/bench_multirun.py", "bench_multirun")
+    theirs = bench.baddbmm_core(stack.functional, params, buffers, *inputs, kl_direction, penalty)
     assert len(theirs) == len(CORE_KEYS)
     for key, a, b in zip(CORE_KEYS, theirs, ours, strict=True):
         assert a.shape == b.shape, key

@@ -3,19 +3,16 @@ fast (no timing is asserted)."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
+from script_modules import load_script  # tests/ is on sys.path (pytest prepends it)
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _gauge():
-    spec = importlib.util.spec_from_file_location("bench_run_overhead", ROOT / "benchmarks" / "bench_run_overhead.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/bench_run_overhead.py", "bench_run_overhead")
 
 
 @pytest.mark.slow

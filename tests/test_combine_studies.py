@@ -3,21 +3,15 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
+from script_modules import load_script  # tests/ is on sys.path (pytest prepends it)
 
 
 def _recipe():
-    path = Path(__file__).resolve().parents[1] / "recipes" / "combine_studies.py"
-    spec = importlib.util.spec_from_file_location("combine_studies_recipe", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script("recipes/combine_studies.py", "combine_studies_recipe")
 
 
 def _study(folder: Path, task: str, swimmers: dict[str, float]) -> Path:

@@ -133,14 +133,9 @@ def test_the_episodes_depend_only_on_the_seed_and_the_count():
 
 def _evaluate_recipe():
     """`recipes/evaluate.py` as a module (recipes are scripts, not a package)."""
-    import importlib.util
-    from pathlib import Path
+    from script_modules import load_script  # tests/ is on sys.path (pytest prepends it)
 
-    path = Path(__file__).resolve().parents[1] / "recipes" / "evaluate.py"
-    spec = importlib.util.spec_from_file_location("evaluate_recipe", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("recipes/evaluate.py", "evaluate_recipe")
 
 
 def test_the_evaluate_recipe_writes_json_and_png_beside_the_policy(tmp_path, capsys, monkeypatch):

@@ -4,26 +4,19 @@ its folder committed; `recipes/evaluate.py --arrival`, which the evaluation-only
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import torch
+from script_modules import load_script  # tests/ is on sys.path (pytest prepends it)
 
 from envs.navigation import NavigationEnv
 from navrl.experiment.export import export_policy
 from navrl.vracer.networks import make_actor_critic
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-
 
 def _recipe(name: str):
-    spec = importlib.util.spec_from_file_location(f"{name}_recipe", RECIPES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclass looks its module up
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"recipes/{name}.py", f"{name}_recipe")  # registered: its dataclass looks its module up
 
 
 def _policy(path: Path, sensors: str = "velocity", seed: int = 0) -> Path:

@@ -106,16 +106,12 @@ def test_trains_resumes_after_sigkill_exports_and_evaluates(tmp_path, algorithm)
 def test_each_learner_has_its_own_default_run_directory():
     """`train_velocity.py`, then `train_sac.py` and `train_ppo.py` with the same sensors and seed write three runs
     (V-RACER's name stays the one the studies and results use)."""
-    import importlib.util
+    from script_modules import load_script  # tests/ is on sys.path (pytest prepends it)
 
     from navrl.experiment.config import VRACERConfig
 
     def config(algorithm: str):
-        path = ROOT / "recipes" / algorithm / f"{algorithm}_factories.py"
-        spec = importlib.util.spec_from_file_location(f"{algorithm}_factories_for_names", path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = module  # a dataclass's module must be importable by name
-        spec.loader.exec_module(module)
+        module = load_script(f"recipes/{algorithm}/{algorithm}_factories.py", f"{algorithm}_factories_for_names")
         return getattr(module, f"{algorithm.upper()}Config")
 
     sac, ppo = config("sac"), config("ppo")
