@@ -266,7 +266,7 @@ def summarize(args: argparse.Namespace, origin: dict, configs: dict[str, list[VR
                   "training_episodes": args.episodes, "evaluation_episodes_per_run": args.eval_episodes,
                   "naive_episodes": args.naive_episodes, "evaluation_seed": EVAL_SEED, "quick": args.quick,
                   "backend": args.backend, "processes": args.processes,
-                  "max_stack": getattr(args, "max_stack", None), "task": task_record(task),
+                  "max_stack": args.max_stack, "task": task_record(task),
                   "overrides": {k: (list(v) if isinstance(v, tuple) else v) for k, v in args.overrides.items()},
                   "config": dataclasses.asdict(first[0]), "command": origin["argv"],
                   "torch_threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
