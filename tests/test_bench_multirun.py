@@ -13,6 +13,8 @@ from navrl.vracer.networks import ActorCriticNet
 from navrl.vracer.refer import PENALTIES
 from navrl.vracer.stacked_net import StackedActorCritic
 
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.numerics]
+
 B = 64
 LOSS_RTOL = B * torch.finfo(torch.float32).eps  # other GEMM kernels, other summation orders (docs/testing.md)
 
